@@ -1,0 +1,227 @@
+//! The job folder: what was asked (job.json), what was planned (plan.json),
+//! what finished (done/NNNNNN.json) and what failed (failed/NNNNNN.json).
+//! Every file is written atomically, so the folder is consistent at any
+//! instant and is the only state a resumed or remote worker needs.
+
+use std::fs;
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+use crate::{JobError, UnitFailure, UnitOutput, UnitSpec};
+
+pub const JOB_FILE: &str = "job.json";
+pub const PLAN_FILE: &str = "plan.json";
+const DONE_DIR: &str = "done";
+const FAILED_DIR: &str = "failed";
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub(crate) struct JobFile {
+    pub kind: String,
+    pub config_hash: String,
+    pub tool: String,
+    pub config: serde_json::Value,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub(crate) struct PlanFile {
+    pub kind: String,
+    pub config_hash: String,
+    pub units: Vec<UnitSpec>,
+}
+
+/// The completion marker of a unit.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct UnitRecord {
+    pub unit: u32,
+    pub label: String,
+    pub config_hash: String,
+    pub output: UnitOutput,
+}
+
+/// The error record of a failed unit.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ErrorRecord {
+    pub unit: u32,
+    pub label: String,
+    pub config_hash: String,
+    pub error: UnitFailure,
+}
+
+impl std::fmt::Display for ErrorRecord {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "unit {} ({}): {}", self.unit, self.label, self.error)
+    }
+}
+
+pub(crate) struct JobDir {
+    pub dir: PathBuf,
+}
+
+fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> Result<Option<T>, JobError> {
+    match fs::read(path) {
+        Ok(b) => serde_json::from_slice(&b)
+            .map(Some)
+            .map_err(|e| JobError::State {
+                path: path.to_path_buf(),
+                reason: format!("unreadable job state: {e}"),
+            }),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
+        Err(e) => Err(JobError::io(path, e)),
+    }
+}
+
+fn write_json<T: Serialize>(path: &Path, value: &T) -> Result<(), JobError> {
+    let mut bytes = serde_json::to_vec_pretty(value).expect("job state serializes");
+    bytes.push(b'\n');
+    shards::fsio::write_atomic(path, &bytes)?;
+    Ok(())
+}
+
+impl JobDir {
+    pub fn create(dir: &Path) -> Result<Self, JobError> {
+        for sub in [DONE_DIR, FAILED_DIR] {
+            let p = dir.join(sub);
+            fs::create_dir_all(&p).map_err(|e| JobError::io(&p, e))?;
+        }
+        Ok(JobDir {
+            dir: dir.to_path_buf(),
+        })
+    }
+
+    pub fn read_job(&self) -> Result<Option<JobFile>, JobError> {
+        read_json(&self.dir.join(JOB_FILE))
+    }
+    pub fn write_job(&self, job: &JobFile) -> Result<(), JobError> {
+        write_json(&self.dir.join(JOB_FILE), job)
+    }
+    pub fn read_plan(&self) -> Result<Option<PlanFile>, JobError> {
+        read_json(&self.dir.join(PLAN_FILE))
+    }
+    pub fn write_plan(&self, plan: &PlanFile) -> Result<(), JobError> {
+        write_json(&self.dir.join(PLAN_FILE), plan)
+    }
+
+    fn unit_file(&self, sub: &str, unit: u32) -> PathBuf {
+        self.dir.join(sub).join(format!("{unit:06}.json"))
+    }
+    pub fn read_done(&self, unit: u32) -> Result<Option<UnitRecord>, JobError> {
+        read_json(&self.unit_file(DONE_DIR, unit))
+    }
+    pub fn write_done(&self, rec: &UnitRecord) -> Result<(), JobError> {
+        // A success supersedes an earlier failure of the same unit.
+        self.clear_failed(rec.unit)?;
+        write_json(&self.unit_file(DONE_DIR, rec.unit), rec)
+    }
+    pub fn read_failed(&self, unit: u32) -> Result<Option<ErrorRecord>, JobError> {
+        read_json(&self.unit_file(FAILED_DIR, unit))
+    }
+    pub fn write_failed(&self, rec: &ErrorRecord) -> Result<(), JobError> {
+        write_json(&self.unit_file(FAILED_DIR, rec.unit), rec)
+    }
+    pub fn clear_failed(&self, unit: u32) -> Result<(), JobError> {
+        let p = self.unit_file(FAILED_DIR, unit);
+        match fs::remove_file(&p) {
+            Err(e) if e.kind() != std::io::ErrorKind::NotFound => Err(JobError::io(&p, e)),
+            _ => Ok(()),
+        }
+    }
+    pub fn remove_done(&self, unit: u32) -> Result<(), JobError> {
+        let p = self.unit_file(DONE_DIR, unit);
+        match fs::remove_file(&p) {
+            Err(e) if e.kind() != std::io::ErrorKind::NotFound => Err(JobError::io(&p, e)),
+            _ => Ok(()),
+        }
+    }
+    /// Drop all progress (used by `--force`).
+    pub fn reset(&self) -> Result<(), JobError> {
+        for sub in [DONE_DIR, FAILED_DIR] {
+            let p = self.dir.join(sub);
+            if p.exists() {
+                fs::remove_dir_all(&p).map_err(|e| JobError::io(&p, e))?;
+            }
+            fs::create_dir_all(&p).map_err(|e| JobError::io(&p, e))?;
+        }
+        for f in [JOB_FILE, PLAN_FILE] {
+            let p = self.dir.join(f);
+            if p.exists() {
+                fs::remove_file(&p).map_err(|e| JobError::io(&p, e))?;
+            }
+        }
+        Ok(())
+    }
+}
+
+/// The outcome of one `run`.
+#[derive(Debug, Clone, Default)]
+pub struct JobReport {
+    pub kind: String,
+    pub planned: usize,
+    /// Units already complete from an earlier run.
+    pub skipped: usize,
+    /// Units run (successfully or not) in this run.
+    pub ran: usize,
+    pub done: usize,
+    pub failed: Vec<ErrorRecord>,
+    /// Units not run because the failure budget was exhausted.
+    pub not_run: usize,
+    pub committed: bool,
+    pub rows: u64,
+    pub items: u64,
+    pub elapsed_s: f64,
+}
+
+impl JobReport {
+    pub fn success(&self) -> bool {
+        self.committed && self.failed.is_empty()
+    }
+}
+
+/// A snapshot of a job folder, for `pipeline jobs status`.
+#[derive(Debug, Clone, Serialize)]
+pub struct JobStatus {
+    pub dir: PathBuf,
+    pub kind: String,
+    pub config_hash: String,
+    pub planned: usize,
+    pub done: usize,
+    pub failed: Vec<ErrorRecord>,
+    pub pending: usize,
+    pub rows: u64,
+}
+
+/// Read a job folder without changing it.
+pub fn status(dir: &Path) -> Result<JobStatus, JobError> {
+    let jd = JobDir {
+        dir: dir.to_path_buf(),
+    };
+    let job = jd.read_job()?.ok_or_else(|| JobError::State {
+        path: dir.join(JOB_FILE),
+        reason: "not a job folder (no job.json)".into(),
+    })?;
+    let plan = jd.read_plan()?;
+    let units = plan.map(|p| p.units).unwrap_or_default();
+    let mut st = JobStatus {
+        dir: dir.to_path_buf(),
+        kind: job.kind,
+        config_hash: job.config_hash.clone(),
+        planned: units.len(),
+        done: 0,
+        failed: Vec::new(),
+        pending: 0,
+        rows: 0,
+    };
+    for u in &units {
+        match jd.read_done(u.id)? {
+            Some(rec) if rec.config_hash == job.config_hash => {
+                st.done += 1;
+                st.rows += rec.output.rows;
+            }
+            _ => match jd.read_failed(u.id)? {
+                Some(err) => st.failed.push(err),
+                None => st.pending += 1,
+            },
+        }
+    }
+    Ok(st)
+}

@@ -1,0 +1,171 @@
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::Mutex;
+
+use jobs::{
+    ErrorRecord, Job, JobError, LocalExecutor, OutputFile, RunOptions, UnitContext, UnitFailure,
+    UnitOutput, UnitRecord, UnitSpec,
+};
+use serde_json::json;
+
+/// Each unit writes `unit-N.txt` with its squares; unit ids in `bad` fail.
+struct Squares {
+    out: PathBuf,
+    n: u32,
+    scale: u64,
+    bad: Mutex<Vec<u32>>,
+    runs: AtomicUsize,
+}
+
+impl Squares {
+    fn new(out: &Path, n: u32, scale: u64, bad: Vec<u32>) -> Self {
+        Squares {
+            out: out.to_path_buf(),
+            n,
+            scale,
+            bad: Mutex::new(bad),
+            runs: AtomicUsize::new(0),
+        }
+    }
+}
+
+impl Job for Squares {
+    fn kind(&self) -> &str {
+        "test.squares"
+    }
+    fn config(&self) -> serde_json::Value {
+        json!({"n": self.n, "scale": self.scale})
+    }
+    fn output_root(&self) -> PathBuf {
+        self.out.clone()
+    }
+    fn plan(&self) -> Result<Vec<UnitSpec>, JobError> {
+        Ok((0..self.n)
+            .map(|i| UnitSpec {
+                id: i,
+                label: format!("unit {i}"),
+                weight: 1,
+                payload: json!({"i": i}),
+            })
+            .collect())
+    }
+    fn run_unit(&self, unit: &UnitSpec, ctx: &UnitContext) -> Result<UnitOutput, UnitFailure> {
+        self.runs.fetch_add(1, Ordering::SeqCst);
+        if self.bad.lock().unwrap().contains(&unit.id) {
+            return Err(UnitFailure {
+                file: Some(format!("input-{}.bin", unit.id)),
+                record: Some("record 3".into()),
+                reason: "value is NaN".into(),
+            });
+        }
+        let text = format!("{}\n", unit.id as u64 * unit.id as u64 * self.scale);
+        let name = format!("unit-{}.txt", unit.id);
+        shards::fsio::write_atomic(&self.out.join(&name), text.as_bytes()).unwrap();
+        ctx.add_items(1);
+        Ok(UnitOutput {
+            files: vec![OutputFile {
+                path: name,
+                bytes: text.len() as u64,
+                xxh3: shards::xxh3_hex(text.as_bytes()),
+            }],
+            rows: 1,
+            items: 1,
+            data: json!(null),
+        })
+    }
+    fn commit(&self, done: &[UnitRecord], failed: &[ErrorRecord]) -> Result<(), JobError> {
+        let mut all = String::new();
+        for d in done {
+            all += &std::fs::read_to_string(self.out.join(&d.output.files[0].path)).unwrap();
+        }
+        all += &format!("failed {}\n", failed.len());
+        shards::fsio::write_atomic(&self.out.join("all.txt"), all.as_bytes()).unwrap();
+        Ok(())
+    }
+    fn clear_outputs(&self) -> Result<(), JobError> {
+        for e in std::fs::read_dir(&self.out).unwrap() {
+            let p = e.unwrap().path();
+            if p.is_file() {
+                std::fs::remove_file(p).unwrap();
+            }
+        }
+        Ok(())
+    }
+}
+
+fn opts() -> RunOptions {
+    RunOptions {
+        progress: false,
+        ..RunOptions::default()
+    }
+}
+
+#[test]
+fn failures_are_recorded_and_retried_and_success_is_not_redone() {
+    let out = tempfile::tempdir().unwrap();
+    let jd = out.path().join("_job");
+    let job = Squares::new(out.path(), 10, 1, vec![3, 7]);
+    let r = jobs::run(&job, &jd, &LocalExecutor::new(2), &opts()).unwrap();
+    assert_eq!((r.done, r.failed.len(), r.ran), (8, 2, 10));
+    assert!(r.committed && !r.success());
+    assert_eq!(r.failed[0].unit, 3);
+    let msg = r.failed[0].to_string();
+    assert!(msg.contains("input-3.bin") && msg.contains("record 3") && msg.contains("NaN"), "{msg}");
+    let st = jobs::status(&jd).unwrap();
+    assert_eq!((st.planned, st.done, st.failed.len(), st.pending), (10, 8, 2, 0));
+
+    // Fix the inputs; only the two failed units run again.
+    job.bad.lock().unwrap().clear();
+    let r = jobs::run(&job, &jd, &LocalExecutor::new(2), &opts()).unwrap();
+    assert_eq!((r.skipped, r.ran, r.done), (8, 2, 10));
+    assert!(r.success());
+    assert_eq!(job.runs.load(Ordering::SeqCst), 12);
+    let all = std::fs::read_to_string(out.path().join("all.txt")).unwrap();
+    let expect: String = (0..10u64).map(|i| format!("{}\n", i * i)).collect::<String>() + "failed 0\n";
+    assert_eq!(all, expect);
+}
+
+#[test]
+fn changed_config_is_refused_with_a_diff_unless_forced() {
+    let out = tempfile::tempdir().unwrap();
+    let jd = out.path().join("_job");
+    jobs::run(&Squares::new(out.path(), 4, 1, vec![]), &jd, &LocalExecutor::new(1), &opts()).unwrap();
+    let changed = Squares::new(out.path(), 4, 2, vec![]);
+    let err = jobs::run(&changed, &jd, &LocalExecutor::new(1), &opts()).unwrap_err();
+    let msg = err.to_string();
+    assert!(msg.contains("scale: 1 -> 2") && msg.contains("--force"), "{msg}");
+    let forced = RunOptions {
+        force: true,
+        ..opts()
+    };
+    let r = jobs::run(&changed, &jd, &LocalExecutor::new(1), &forced).unwrap();
+    assert_eq!((r.skipped, r.ran), (0, 4));
+    assert_eq!(std::fs::read_to_string(out.path().join("unit-3.txt")).unwrap(), "18\n");
+}
+
+#[test]
+fn failure_budget_stops_scheduling_and_skips_commit() {
+    let out = tempfile::tempdir().unwrap();
+    let jd = out.path().join("_job");
+    let job = Squares::new(out.path(), 20, 1, (0..20).collect());
+    let o = RunOptions {
+        max_failures: Some(2),
+        ..opts()
+    };
+    let r = jobs::run(&job, &jd, &LocalExecutor::new(1), &o).unwrap();
+    assert_eq!(r.failed.len(), 3);
+    assert!(r.not_run > 0 && !r.committed);
+    assert!(!out.path().join("all.txt").exists());
+}
+
+#[test]
+fn a_unit_whose_output_vanished_is_redone() {
+    let out = tempfile::tempdir().unwrap();
+    let jd = out.path().join("_job");
+    let job = Squares::new(out.path(), 3, 1, vec![]);
+    jobs::run(&job, &jd, &LocalExecutor::new(1), &opts()).unwrap();
+    std::fs::remove_file(out.path().join("unit-1.txt")).unwrap();
+    let r = jobs::run(&job, &jd, &LocalExecutor::new(1), &opts()).unwrap();
+    assert_eq!((r.skipped, r.ran), (2, 1));
+    assert!(out.path().join("unit-1.txt").exists());
+}

@@ -1,0 +1,60 @@
+use std::path::PathBuf;
+
+/// Everything that can go wrong with a shard dataset. Each variant names the
+/// file involved so a user can find the broken piece among thousands.
+#[derive(Debug, thiserror::Error)]
+pub enum ShardError {
+    #[error("{path}: {source}")]
+    Io {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("{path}: parquet: {source}")]
+    Parquet {
+        path: PathBuf,
+        #[source]
+        source: parquet::errors::ParquetError,
+    },
+    #[error("{path}: arrow: {source}")]
+    Arrow {
+        path: PathBuf,
+        #[source]
+        source: arrow_schema::ArrowError,
+    },
+    #[error("{path}: invalid manifest: {reason}")]
+    Manifest { path: PathBuf, reason: String },
+    #[error("{path}: checksum mismatch: manifest says xxh3 {expected}, file has {actual}")]
+    Checksum {
+        path: PathBuf,
+        expected: String,
+        actual: String,
+    },
+    #[error("{path}: size mismatch: manifest says {expected} bytes, file has {actual}")]
+    Size {
+        path: PathBuf,
+        expected: u64,
+        actual: u64,
+    },
+    #[error("{path}: schema mismatch: {reason}")]
+    Schema { path: PathBuf, reason: String },
+    #[error("row {row} out of range: dataset has {total} rows")]
+    RowOutOfRange { row: u64, total: u64 },
+    #[error("{0}")]
+    Invalid(String),
+}
+
+impl ShardError {
+    pub(crate) fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
+        ShardError::Io {
+            path: path.into(),
+            source,
+        }
+    }
+    pub(crate) fn parquet(path: impl Into<PathBuf>, source: parquet::errors::ParquetError) -> Self {
+        ShardError::Parquet {
+            path: path.into(),
+            source,
+        }
+    }
+}

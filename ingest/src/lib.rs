@@ -1,1 +1,23 @@
-//! placeholder
+//! Ingest: robot datasets in, normalized action chunks out.
+//!
+//! Each dataset format is a [`Source`]; everything after reading — mapping
+//! into the unified slot table, statistics, normalization, chunking, shard
+//! writing, resumable job execution — is shared, so a chunk means the same
+//! thing whichever format it came from.
+
+mod chunk;
+mod columns;
+mod config;
+mod error;
+mod job;
+mod lerobot;
+pub mod slots;
+mod source;
+pub mod stats;
+
+pub use chunk::{chunk_schema, ChunkBatchBuilder, UnifiedEpisode};
+pub use config::{ChunkConfig, ColumnMap, IngestConfig, SlotMap, SourceConfig, SourceKind, UnitConfig};
+pub use error::IngestError;
+pub use job::{compute_stats, ingest, IngestOutcome, IngestPlan, JOBS_DIR, STATS_FILE};
+pub use source::{open_source, Episode, EpisodeRef, Segment, Source, VideoStream};
+pub use stats::{Field, Normalizer, StatsFile};

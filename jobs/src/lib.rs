@@ -22,7 +22,7 @@ mod state;
 pub use diff::config_diff;
 pub use executor::{Executor, LocalExecutor};
 pub use runner::{run, RunOptions};
-pub use state::{status, ErrorRecord, JobReport, JobStatus, UnitRecord, JOB_FILE};
+pub use state::{status, stored_config, ErrorRecord, JobReport, JobStatus, UnitRecord, JOB_FILE};
 
 use std::path::PathBuf;
 

@@ -177,6 +177,11 @@ impl JobReport {
     }
 }
 
+/// The config a job folder was created with, if any.
+pub fn stored_config(dir: &Path) -> Result<Option<serde_json::Value>, JobError> {
+    Ok(read_json::<JobFile>(&dir.join(JOB_FILE))?.map(|j| j.config))
+}
+
 /// A snapshot of a job folder, for `pipeline jobs status`.
 #[derive(Debug, Clone, Serialize)]
 pub struct JobStatus {

@@ -1,0 +1,515 @@
+//! `pipeline ingest` as two jobs over the same units: a statistics pass
+//! (partial histograms per unit, merged in unit order into `stats.json`),
+//! then a chunking pass that normalizes with those statistics and writes one
+//! shard group per unit, committed into the dataset manifest in unit order.
+//! Two passes because normalization needs global quantiles; the same units
+//! because planning is then done once and both passes resume the same way.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use jobs::{ErrorRecord, Executor, Job, JobError, JobReport, OutputFile, RunOptions, UnitContext,
+    UnitFailure, UnitOutput, UnitRecord, UnitSpec};
+use serde::{Deserialize, Serialize};
+use serde_json::{json, Value};
+use shards::{InputFile, Manifest, RecordKind, ShardWriter, WrittenShard};
+
+use crate::chunk::{chunk_schema, ChunkBatchBuilder, UnifiedEpisode};
+use crate::slots::{self, NUM_SLOTS, SLOT_TABLE_VERSION};
+use crate::source::{open_source, EpisodeRef, Source};
+use crate::stats::{Field, StatsAcc, StatsFile};
+use crate::{IngestConfig, IngestError};
+
+/// Where the job folders of a dataset live, relative to the dataset.
+pub const JOBS_DIR: &str = "_jobs";
+pub const STATS_FILE: &str = "stats.json";
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+struct UnitPayload {
+    source: usize,
+    episodes: Vec<i64>,
+}
+
+/// Opened sources and the unit plan shared by both passes.
+pub struct IngestPlan {
+    pub cfg: IngestConfig,
+    pub out: PathBuf,
+    sources: Vec<Box<dyn Source>>,
+    action_slots: Vec<Vec<Option<usize>>>,
+    state_slots: Vec<Vec<Option<usize>>>,
+    units: Vec<UnitSpec>,
+}
+
+impl IngestPlan {
+    pub fn open(cfg: IngestConfig, out: &Path) -> Result<Self, IngestError> {
+        let mut sources = Vec::new();
+        let mut action_slots = Vec::new();
+        let mut state_slots = Vec::new();
+        for s in &cfg.sources {
+            let src = open_source(s)?;
+            action_slots.push(slots::resolve(&s.slots.action).expect("validated"));
+            state_slots.push(
+                slots::resolve(s.slots.state.as_ref().unwrap_or(&s.slots.action))
+                    .expect("validated"),
+            );
+            sources.push(src);
+        }
+        // Group consecutive episodes of a source into units of about
+        // frames_per_unit frames; never split an episode.
+        let mut units = Vec::new();
+        for (si, src) in sources.iter().enumerate() {
+            let mut group: Vec<&EpisodeRef> = Vec::new();
+            let mut frames = 0u64;
+            let flush = |group: &mut Vec<&EpisodeRef>, frames: &mut u64, units: &mut Vec<UnitSpec>| {
+                if group.is_empty() {
+                    return;
+                }
+                let (a, b) = (group[0].index, group[group.len() - 1].index);
+                units.push(UnitSpec {
+                    id: units.len() as u32,
+                    label: format!("{} episodes {a}-{b}", src.name()),
+                    weight: *frames,
+                    payload: serde_json::to_value(UnitPayload {
+                        source: si,
+                        episodes: group.iter().map(|e| e.index).collect(),
+                    })
+                    .expect("payload serializes"),
+                });
+                group.clear();
+                *frames = 0;
+            };
+            for e in src.episodes() {
+                if !group.is_empty() && frames + e.frames > cfg.units.frames_per_unit {
+                    flush(&mut group, &mut frames, &mut units);
+                }
+                group.push(e);
+                frames += e.frames;
+            }
+            flush(&mut group, &mut frames, &mut units);
+        }
+        Ok(IngestPlan {
+            cfg,
+            out: out.to_path_buf(),
+            sources,
+            action_slots,
+            state_slots,
+            units,
+        })
+    }
+
+    pub fn sources(&self) -> &[Box<dyn Source>] {
+        &self.sources
+    }
+
+    pub fn units(&self) -> &[UnitSpec] {
+        &self.units
+    }
+
+    fn unit_episodes(&self, unit: &UnitSpec) -> Result<(usize, Vec<EpisodeRef>), UnitFailure> {
+        let p: UnitPayload = serde_json::from_value(unit.payload.clone())
+            .map_err(|e| UnitFailure::new(format!("bad unit payload: {e}")))?;
+        let src = self
+            .sources
+            .get(p.source)
+            .ok_or_else(|| UnitFailure::new("unit names a source that does not exist"))?;
+        let eps = src
+            .episodes()
+            .iter()
+            .filter(|e| p.episodes.binary_search(&e.index).is_ok())
+            .cloned()
+            .collect();
+        Ok((p.source, eps))
+    }
+
+    fn job_dir(&self, name: &str) -> PathBuf {
+        self.out.join(JOBS_DIR).join(name)
+    }
+}
+
+fn to_failure(e: IngestError) -> UnitFailure {
+    e.to_failure()
+}
+
+fn remove_if_exists(p: &Path) -> Result<(), JobError> {
+    match std::fs::remove_file(p) {
+        Err(e) if e.kind() != std::io::ErrorKind::NotFound => Err(JobError::io(p, e)),
+        _ => Ok(()),
+    }
+}
+
+// ---------------------------------------------------------------- statistics
+
+pub struct StatsJob<'a> {
+    plan: &'a IngestPlan,
+}
+
+impl StatsJob<'_> {
+    fn parts_dir(&self) -> PathBuf {
+        self.plan.job_dir("stats").join("parts")
+    }
+    fn part_rel(&self, id: u32) -> String {
+        format!("{JOBS_DIR}/stats/parts/u{id:06}.bin")
+    }
+}
+
+impl Job for StatsJob<'_> {
+    fn kind(&self) -> &str {
+        "ingest.stats"
+    }
+    fn config(&self) -> Value {
+        json!({
+            "sources": self.plan.cfg.sources,
+            "units": self.plan.cfg.units,
+            "slot_table": SLOT_TABLE_VERSION,
+        })
+    }
+    fn output_root(&self) -> PathBuf {
+        self.plan.out.clone()
+    }
+    fn plan(&self) -> Result<Vec<UnitSpec>, JobError> {
+        Ok(self.plan.units.clone())
+    }
+    fn run_unit(&self, unit: &UnitSpec, ctx: &UnitContext) -> Result<UnitOutput, UnitFailure> {
+        let (si, eps) = self.plan.unit_episodes(unit)?;
+        let src = &self.plan.sources[si];
+        let mut acc = StatsAcc::default();
+        let mut inputs = Vec::new();
+        let mut frames = 0u64;
+        let (aslots, sslots) = (&self.plan.action_slots[si], &self.plan.state_slots[si]);
+        src.read(&eps, &mut inputs, &mut |ep| {
+            acc.push_frames(src.embodiment(), Field::Action, &ep.action, ep.action_dim, aslots);
+            acc.push_frames(src.embodiment(), Field::State, &ep.state, ep.state_dim, sslots);
+            frames += ep.frames() as u64;
+            ctx.add_items(ep.frames() as u64);
+            Ok(())
+        })
+        .map_err(to_failure)?;
+        let bytes = acc.encode();
+        std::fs::create_dir_all(self.parts_dir())
+            .map_err(|e| UnitFailure::new(format!("{}: {e}", self.parts_dir().display())))?;
+        let rel = self.part_rel(unit.id);
+        shards::fsio::write_atomic(&self.plan.out.join(&rel), &bytes)
+            .map_err(|e| UnitFailure::new(e.to_string()))?;
+        Ok(UnitOutput {
+            files: vec![OutputFile {
+                path: rel,
+                bytes: bytes.len() as u64,
+                xxh3: shards::xxh3_hex(&bytes),
+            }],
+            rows: eps.len() as u64,
+            items: frames,
+            data: json!({ "inputs": inputs }),
+        })
+    }
+    fn commit(&self, done: &[UnitRecord], _failed: &[ErrorRecord]) -> Result<(), JobError> {
+        let mut all = StatsAcc::default();
+        for d in done {
+            let path = self.plan.out.join(&d.output.files[0].path);
+            let bytes = std::fs::read(&path).map_err(|e| JobError::io(&path, e))?;
+            let part = StatsAcc::decode(&bytes, &path).map_err(|e| JobError::Commit(e.to_string()))?;
+            all.merge(&part);
+        }
+        let file = all.finish();
+        shards::fsio::write_atomic(&self.plan.out.join(STATS_FILE), &file.to_bytes())?;
+        Ok(())
+    }
+    fn clear_outputs(&self) -> Result<(), JobError> {
+        let parts = self.parts_dir();
+        if parts.exists() {
+            std::fs::remove_dir_all(&parts).map_err(|e| JobError::io(&parts, e))?;
+        }
+        remove_if_exists(&self.plan.out.join(STATS_FILE))
+    }
+}
+
+// ---------------------------------------------------------------- chunks
+
+pub struct ChunkJob<'a> {
+    plan: &'a IngestPlan,
+    stats: StatsFile,
+    stats_xxh3: String,
+}
+
+#[derive(Debug, Serialize, Deserialize)]
+struct ChunkUnitData {
+    inputs: Vec<InputFile>,
+    episodes: u64,
+    frames: u64,
+    shards: Vec<WrittenShard>,
+}
+
+impl Job for ChunkJob<'_> {
+    fn kind(&self) -> &str {
+        "ingest.chunks"
+    }
+    fn config(&self) -> Value {
+        let c = &self.plan.cfg;
+        json!({
+            "sources": c.sources,
+            "chunk": c.chunk,
+            "units": c.units,
+            "shards": c.shards,
+            "stats_xxh3": self.stats_xxh3,
+            "slot_table": SLOT_TABLE_VERSION,
+            "schema": shards::schema_fingerprint(&chunk_schema(c.chunk.horizon)),
+        })
+    }
+    fn output_root(&self) -> PathBuf {
+        self.plan.out.clone()
+    }
+    fn plan(&self) -> Result<Vec<UnitSpec>, JobError> {
+        Ok(self.plan.units.clone())
+    }
+    fn run_unit(&self, unit: &UnitSpec, ctx: &UnitContext) -> Result<UnitOutput, UnitFailure> {
+        let (si, eps) = self.plan.unit_episodes(unit)?;
+        let src = &self.plan.sources[si];
+        let cfg = &self.plan.cfg;
+        let anorm = self
+            .stats
+            .normalizer(src.embodiment(), Field::Action)
+            .map_err(UnitFailure::new)?;
+        let snorm = if src.state_dim() > 0 {
+            Some(
+                self.stats
+                    .normalizer(src.embodiment(), Field::State)
+                    .map_err(UnitFailure::new)?,
+            )
+        } else {
+            None
+        };
+        for (d, slot) in self.plan.action_slots[si].iter().enumerate() {
+            if let Some(slot) = slot {
+                if !anorm.has(*slot) {
+                    return Err(UnitFailure::new(format!(
+                        "statistics of {} have no action slot {} (input dimension {d})",
+                        src.embodiment(),
+                        slots::slot_names()[*slot]
+                    )));
+                }
+            }
+        }
+        let prefix = format!("u{:06}", unit.id);
+        remove_unit_shards(&self.plan.out, &prefix).map_err(|e| UnitFailure::new(e.to_string()))?;
+        let schema = chunk_schema(cfg.chunk.horizon);
+        let mut writer = ShardWriter::new(&self.plan.out, &prefix, schema, cfg.shards.clone())
+            .map_err(|e| UnitFailure::new(e.to_string()))?;
+        let block = cfg.shards.row_group_rows.max(1);
+        let mut builder = ChunkBatchBuilder::new(cfg.chunk.horizon);
+        let mut inputs = Vec::new();
+        let (mut n_eps, mut frames, mut rows) = (0u64, 0u64, 0u64);
+        let write_err = |e: shards::ShardError| IngestError::Shards(e);
+        src.read(&eps, &mut inputs, &mut |ep| {
+            let uni = UnifiedEpisode::new(
+                src.name(),
+                src.embodiment(),
+                src.fps(),
+                &ep,
+                &self.plan.action_slots[si],
+                &self.plan.state_slots[si],
+                &anorm,
+                snorm.as_ref(),
+            );
+            for s in uni.starts(cfg.chunk.stride) {
+                builder.push(&uni, s);
+                if builder.len() == block {
+                    rows += builder.len() as u64;
+                    writer.write(&builder.finish()).map_err(write_err)?;
+                }
+            }
+            n_eps += 1;
+            frames += ep.frames() as u64;
+            ctx.add_items(ep.frames() as u64);
+            Ok(())
+        })
+        .map_err(to_failure)?;
+        if !builder.is_empty() {
+            rows += builder.len() as u64;
+            writer
+                .write(&builder.finish())
+                .map_err(|e| UnitFailure::new(e.to_string()))?;
+        }
+        let written = writer.finish().map_err(|e| UnitFailure::new(e.to_string()))?;
+        Ok(UnitOutput {
+            files: written
+                .iter()
+                .map(|w| OutputFile {
+                    path: w.file.clone(),
+                    bytes: w.bytes,
+                    xxh3: w.xxh3.clone(),
+                })
+                .collect(),
+            rows,
+            items: frames,
+            data: serde_json::to_value(ChunkUnitData {
+                inputs,
+                episodes: n_eps,
+                frames,
+                shards: written,
+            })
+            .expect("unit data serializes"),
+        })
+    }
+    fn commit(&self, done: &[UnitRecord], failed: &[ErrorRecord]) -> Result<(), JobError> {
+        let cfg = &self.plan.cfg;
+        let schema = chunk_schema(cfg.chunk.horizon);
+        let mut m = Manifest::new(RecordKind::ActionChunks, shards::schema_fingerprint(&schema));
+        let mut inputs: BTreeMap<String, InputFile> = BTreeMap::new();
+        for src in &self.plan.sources {
+            for f in src.meta_inputs().map_err(|e| JobError::Commit(e.to_string()))? {
+                inputs.insert(f.path.clone(), f);
+            }
+        }
+        let (mut episodes, mut frames) = (0u64, 0u64);
+        for d in done {
+            let data: ChunkUnitData = serde_json::from_value(d.output.data.clone())
+                .map_err(|e| JobError::Commit(format!("unit {}: {e}", d.unit)))?;
+            for s in data.shards {
+                m.push_shard(s.file, s.rows, s.bytes, s.xxh3);
+            }
+            for f in data.inputs {
+                inputs.insert(f.path.clone(), f);
+            }
+            episodes += data.episodes;
+            frames += data.frames;
+        }
+        let attr = |m: &mut Manifest, k: &str, v: Value| {
+            m.attrs.insert(k.to_string(), v);
+        };
+        attr(&mut m, "horizon", json!(cfg.chunk.horizon));
+        attr(&mut m, "stride", json!(cfg.chunk.stride));
+        attr(&mut m, "slots", json!(NUM_SLOTS));
+        attr(&mut m, "slot_table", json!(SLOT_TABLE_VERSION));
+        attr(&mut m, "slot_names", json!(slots::slot_names()));
+        attr(&mut m, "stats", json!({"file": STATS_FILE, "xxh3": self.stats_xxh3}));
+        attr(
+            &mut m,
+            "sources",
+            Value::Array(self.plan.sources.iter().map(|s| s.describe()).collect()),
+        );
+        attr(&mut m, "episodes", json!(episodes));
+        attr(&mut m, "frames", json!(frames));
+        attr(
+            &mut m,
+            "failed_units",
+            Value::Array(
+                failed
+                    .iter()
+                    .map(|f| json!({"unit": f.unit, "label": f.label, "error": f.error.to_string()}))
+                    .collect(),
+            ),
+        );
+        m.provenance = shards::Provenance {
+            tool: format!("pipeline {}", env!("CARGO_PKG_VERSION")),
+            config_hash: jobs::config_hash(&self.config()),
+            inputs: inputs.into_values().collect(),
+        };
+        m.store(&self.plan.out)?;
+        Ok(())
+    }
+    fn clear_outputs(&self) -> Result<(), JobError> {
+        remove_if_exists(&self.plan.out.join(shards::MANIFEST_FILE))?;
+        remove_unit_shards(&self.plan.out, "u").map_err(|e| JobError::Commit(e.to_string()))
+    }
+}
+
+/// Remove shard files (and temporaries) whose names start with `prefix`.
+fn remove_unit_shards(dir: &Path, prefix: &str) -> std::io::Result<()> {
+    let entries = match std::fs::read_dir(dir) {
+        Ok(e) => e,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(()),
+        Err(e) => return Err(e),
+    };
+    for e in entries {
+        let p = e?.path();
+        let name = p.file_name().and_then(|n| n.to_str()).unwrap_or("");
+        let is_shard = name.ends_with(".parquet") || name.ends_with(".parquet.tmp");
+        if is_shard && name.starts_with(prefix) {
+            std::fs::remove_file(&p)?;
+        }
+    }
+    Ok(())
+}
+
+// ---------------------------------------------------------------- driver
+
+/// What `ingest` did, pass by pass.
+#[derive(Debug)]
+pub struct IngestOutcome {
+    pub stats: Option<JobReport>,
+    pub chunks: Option<JobReport>,
+    pub out: PathBuf,
+}
+
+impl IngestOutcome {
+    pub fn reports(&self) -> impl Iterator<Item = &JobReport> {
+        self.stats.iter().chain(self.chunks.iter())
+    }
+}
+
+/// Run the statistics pass only (`pipeline stats`).
+pub fn compute_stats(
+    plan: &IngestPlan,
+    exec: &dyn Executor,
+    opts: &RunOptions,
+) -> Result<JobReport, IngestError> {
+    std::fs::create_dir_all(&plan.out).map_err(|e| IngestError::io(&plan.out, e))?;
+    let job = StatsJob { plan };
+    jobs::run(&job, &plan.job_dir("stats"), exec, opts).map_err(IngestError::Job)
+}
+
+/// Run both passes (`pipeline ingest`). The chunk pass runs only once the
+/// statistics are committed; a statistics pass with failed units still
+/// commits (its stats cover the good episodes) unless over the failure budget.
+pub fn ingest(
+    plan: &IngestPlan,
+    exec: &dyn Executor,
+    opts: &RunOptions,
+) -> Result<IngestOutcome, IngestError> {
+    std::fs::create_dir_all(&plan.out).map_err(|e| IngestError::io(&plan.out, e))?;
+    let (stats_report, stats_path) = match &plan.cfg.stats_from {
+        Some(p) => (None, p.clone()),
+        None => {
+            let r = compute_stats(plan, exec, opts)?;
+            let committed = r.committed;
+            if !committed {
+                return Ok(IngestOutcome {
+                    stats: Some(r),
+                    chunks: None,
+                    out: plan.out.clone(),
+                });
+            }
+            (Some(r), plan.out.join(STATS_FILE))
+        }
+    };
+    let stats = StatsFile::load(&stats_path)?;
+    let bytes = stats.to_bytes();
+    if plan.cfg.stats_from.is_some() {
+        shards::fsio::write_atomic(&plan.out.join(STATS_FILE), &bytes)?;
+    }
+    let job = ChunkJob {
+        plan,
+        stats,
+        stats_xxh3: shards::xxh3_hex(&bytes),
+    };
+    // New statistics (a repaired input added episodes) invalidate every
+    // chunk, but they are derived data, not a config change: redo all
+    // chunks without asking for --force.
+    let dir = plan.job_dir("chunks");
+    let mut chunk_opts = opts.clone();
+    if let Some(mut old) = jobs::stored_config(&dir)? {
+        let new = job.config();
+        if old.get("stats_xxh3") != new.get("stats_xxh3") {
+            old["stats_xxh3"] = new["stats_xxh3"].clone();
+            if old == new {
+                tracing::warn!("normalization statistics changed: re-chunking every unit");
+                chunk_opts.force = true;
+            }
+        }
+    }
+    let chunks = jobs::run(&job, &dir, exec, &chunk_opts).map_err(IngestError::Job)?;
+    Ok(IngestOutcome {
+        stats: stats_report,
+        chunks: Some(chunks),
+        out: plan.out.clone(),
+    })
+}

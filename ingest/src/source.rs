@@ -1,0 +1,170 @@
+//! The `Source` trait: what every dataset reader provides.
+//!
+//! A source lists its episodes cheaply (from metadata, without reading data)
+//! so a job can plan units up front, then reads any subset of them on demand.
+//! Episodes come out already validated and in raw units; normalization and
+//! chunking are shared code, so every format gets identical semantics.
+
+use std::path::PathBuf;
+
+use serde::Serialize;
+use shards::InputFile;
+
+use crate::IngestError;
+
+/// An episode as listed by a source, before its data is read.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct EpisodeRef {
+    pub index: i64,
+    /// Frame count from metadata (used for planning; checked on read).
+    pub frames: u64,
+    /// The file holding its data, relative to the source root.
+    pub file: String,
+}
+
+/// A camera stream an episode's frames can be looked up in.
+#[derive(Debug, Clone, PartialEq)]
+pub struct VideoStream {
+    pub camera: String,
+    /// Relative to the source root.
+    pub path: String,
+    /// Time of the episode's first frame within the video file (seconds).
+    pub time_offset: f64,
+    pub fps: f64,
+}
+
+/// A language-annotated sub-task span (inclusive start, exclusive end frame).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Segment {
+    pub start_frame: usize,
+    pub end_frame: usize,
+    pub text: String,
+    pub skill: Option<String>,
+}
+
+/// One validated episode in raw units.
+#[derive(Debug, Clone)]
+pub struct Episode {
+    pub index: i64,
+    /// The data file, for error messages.
+    pub file: PathBuf,
+    /// Seconds, strictly increasing.
+    pub timestamps: Vec<f64>,
+    /// Row-major frames x action_dim.
+    pub action: Vec<f32>,
+    pub action_dim: usize,
+    /// Row-major frames x state_dim (state_dim may be 0).
+    pub state: Vec<f32>,
+    pub state_dim: usize,
+    /// Distinct instruction texts and, per frame, which one applies.
+    pub instructions: Vec<String>,
+    pub frame_instruction: Vec<u32>,
+    pub segments: Vec<Segment>,
+    pub videos: Vec<VideoStream>,
+}
+
+impl Episode {
+    pub fn frames(&self) -> usize {
+        self.timestamps.len()
+    }
+
+    /// Check the invariants every consumer relies on; the error names the
+    /// episode, frame and reason.
+    pub fn validate(&self) -> Result<(), IngestError> {
+        let bad = |frame: Option<usize>, reason: String| IngestError::Episode {
+            path: self.file.clone(),
+            episode: self.index,
+            frame,
+            reason,
+        };
+        let n = self.frames();
+        if n == 0 {
+            return Err(bad(None, "episode is empty (0 frames)".into()));
+        }
+        if self.action.len() != n * self.action_dim {
+            return Err(bad(
+                None,
+                format!(
+                    "action has {} values for {n} frames of {} dims",
+                    self.action.len(),
+                    self.action_dim
+                ),
+            ));
+        }
+        if self.state.len() != n * self.state_dim {
+            return Err(bad(
+                None,
+                format!(
+                    "state has {} values for {n} frames of {} dims",
+                    self.state.len(),
+                    self.state_dim
+                ),
+            ));
+        }
+        for (i, t) in self.timestamps.iter().enumerate() {
+            if !t.is_finite() {
+                return Err(bad(Some(i), format!("timestamp is {t}")));
+            }
+            if i > 0 && *t <= self.timestamps[i - 1] {
+                return Err(bad(
+                    Some(i),
+                    format!(
+                        "timestamps are not strictly increasing ({} then {t})",
+                        self.timestamps[i - 1]
+                    ),
+                ));
+            }
+        }
+        for (what, data, dim) in [
+            ("action", &self.action, self.action_dim),
+            ("state", &self.state, self.state_dim),
+        ] {
+            if let Some(pos) = data.iter().position(|v| !v.is_finite()) {
+                return Err(bad(
+                    Some(pos / dim),
+                    format!("{what} dimension {} is {}", pos % dim, data[pos]),
+                ));
+            }
+        }
+        if self.frame_instruction.len() != n
+            || self
+                .frame_instruction
+                .iter()
+                .any(|&i| i as usize >= self.instructions.len())
+        {
+            return Err(bad(None, "per-frame instruction table is inconsistent".into()));
+        }
+        Ok(())
+    }
+}
+
+/// A dataset reader.
+pub trait Source: Send + Sync {
+    fn name(&self) -> &str;
+    fn embodiment(&self) -> &str;
+    /// Control rate of the episodes (frames per second).
+    fn fps(&self) -> f64;
+    fn action_dim(&self) -> usize;
+    fn state_dim(&self) -> usize;
+    /// Format facts recorded in the dataset manifest (version, root, names).
+    fn describe(&self) -> serde_json::Value;
+    /// Metadata files the source was opened from, for provenance.
+    fn meta_inputs(&self) -> Result<Vec<InputFile>, IngestError>;
+    /// Every selected episode, sorted by index.
+    fn episodes(&self) -> &[EpisodeRef];
+    /// Read these episodes (a subset of `episodes()`), calling `sink` for each
+    /// in the given order, and record each data file read in `inputs`.
+    fn read(
+        &self,
+        episodes: &[EpisodeRef],
+        inputs: &mut Vec<InputFile>,
+        sink: &mut dyn FnMut(Episode) -> Result<(), IngestError>,
+    ) -> Result<(), IngestError>;
+}
+
+/// Open the source a config entry describes.
+pub fn open_source(cfg: &crate::SourceConfig) -> Result<Box<dyn Source>, IngestError> {
+    match cfg.kind {
+        crate::SourceKind::Lerobot => Ok(Box::new(crate::lerobot::LeRobot::open(cfg)?)),
+    }
+}

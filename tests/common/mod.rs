@@ -1,0 +1,103 @@
+//! Helpers shared by the CLI integration tests.
+#![allow(dead_code)]
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+pub fn repo() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+}
+
+pub fn g1() -> PathBuf {
+    repo().join("data/lerobot-v21-unitree-g1")
+}
+
+pub fn pipeline() -> Command {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_pipeline"));
+    c.env("RUST_LOG", "warn");
+    c
+}
+
+pub fn run(args: &[&str]) -> Output {
+    pipeline().args(args).output().expect("pipeline runs")
+}
+
+pub fn text(o: &Output) -> String {
+    format!(
+        "status {:?}\nstdout:\n{}\nstderr:\n{}",
+        o.status.code(),
+        String::from_utf8_lossy(&o.stdout),
+        String::from_utf8_lossy(&o.stderr)
+    )
+}
+
+/// A G1 ingest config over `root` with small units so jobs have many of them.
+pub fn g1_config(dir: &Path, root: &Path, max_episodes: usize, frames_per_unit: u64) -> PathBuf {
+    let cfg = format!(
+        r#"
+[[sources]]
+name = "g1"
+type = "lerobot"
+path = "{}"
+embodiment = "unitree_g1_inspire"
+max_episodes = {max_episodes}
+slots.action = ["left_arm.0-6", "right_arm.0-6", "left_hand.0-5", "right_hand.0-5"]
+
+[units]
+frames_per_unit = {frames_per_unit}
+
+[shards]
+row_group_rows = 256
+"#,
+        root.display()
+    );
+    let p = dir.join("ingest.toml");
+    std::fs::write(&p, cfg).unwrap();
+    p
+}
+
+/// Every published file of a dataset (job folders excluded), name -> bytes.
+pub fn dataset_files(dir: &Path) -> Vec<(String, Vec<u8>)> {
+    let mut out: Vec<(String, Vec<u8>)> = std::fs::read_dir(dir)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.is_file())
+        .map(|p| {
+            (
+                p.file_name().unwrap().to_string_lossy().to_string(),
+                std::fs::read(&p).unwrap(),
+            )
+        })
+        .collect();
+    out.sort();
+    out
+}
+
+pub fn assert_same_dataset(a: &Path, b: &Path) {
+    let fa = dataset_files(a);
+    let fb = dataset_files(b);
+    let names_a: Vec<&String> = fa.iter().map(|f| &f.0).collect();
+    let names_b: Vec<&String> = fb.iter().map(|f| &f.0).collect();
+    assert_eq!(names_a, names_b, "different file sets");
+    for ((n, x), (_, y)) in fa.iter().zip(&fb) {
+        assert!(x == y, "{n} differs between {} and {}", a.display(), b.display());
+    }
+}
+
+/// Copy a dataset directory tree (so a test can damage its copy).
+pub fn copy_tree(src: &Path, dst: &Path) {
+    std::fs::create_dir_all(dst).unwrap();
+    for e in std::fs::read_dir(src).unwrap() {
+        let p = e.unwrap().path();
+        let t = dst.join(p.file_name().unwrap());
+        if p.is_dir() {
+            copy_tree(&p, &t);
+        } else {
+            std::fs::copy(&p, &t).unwrap();
+            let mut perm = std::fs::metadata(&t).unwrap().permissions();
+            #[allow(clippy::permissions_set_readonly_false)]
+            perm.set_readonly(false);
+            std::fs::set_permissions(&t, perm).unwrap();
+        }
+    }
+}

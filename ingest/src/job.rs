@@ -482,7 +482,8 @@ pub fn ingest(
         }
     };
     let stats = StatsFile::load(&stats_path)?;
-    let bytes = stats.to_bytes();
+    // Hash the file as stored: it is what the manifest points readers to.
+    let bytes = std::fs::read(&stats_path).map_err(|e| IngestError::io(&stats_path, e))?;
     if plan.cfg.stats_from.is_some() {
         shards::fsio::write_atomic(&plan.out.join(STATS_FILE), &bytes)?;
     }

@@ -17,7 +17,7 @@ if [ ${#missing[@]} -gt 0 ]; then
   DEBIAN_FRONTEND=noninteractive $sudo apt-get install -y -q "${missing[@]}"
 fi
 if ! command -v cargo >/dev/null 2>&1; then
-  echo "setup: a Rust toolchain (cargo, rustc >= 1.85) is required: https://rustup.rs" >&2
+  echo "setup: a Rust toolchain (cargo, rustc >= 1.91) is required: https://rustup.rs" >&2
   exit 1
 fi
 if ! "$PIPELINE_PYTHON" -c "import numpy, pyarrow, polars" >/dev/null 2>&1; then

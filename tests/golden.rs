@@ -82,7 +82,7 @@ fn todays_ingest_reproduces_the_golden_records() {
     let t = tempfile::tempdir().unwrap();
     let out = t.path().join("o");
     let cfg = repo().join("tests/data/golden/golden.toml");
-    let o = run(&["ingest", "--config", cfg.to_str().unwrap(), "--out", out.to_str().unwrap(), "--no-progress"]);
+    let o = ingest(&cfg, &out, &[]);
     assert!(o.status.success(), "{}", text(&o));
     let a = ShardDataset::open(&golden()).unwrap();
     let b = ShardDataset::open(&out).unwrap();

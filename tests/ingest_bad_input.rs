@@ -118,14 +118,7 @@ fn bad_episodes_fail_alone_and_good_ones_land() {
 
     let cfg = g1_config(t.path(), &root, 100, 1);
     let out = t.path().join("out");
-    let o = run(&[
-        "ingest",
-        "--config",
-        cfg.to_str().unwrap(),
-        "--out",
-        out.to_str().unwrap(),
-        "--no-progress",
-    ]);
+    let o = ingest(&cfg, &out, &[]);
     assert_eq!(o.status.code(), Some(2), "partial failure exit code\n{}", text(&o));
     let s = String::from_utf8_lossy(&o.stdout).to_string();
     let expect = [
@@ -166,14 +159,7 @@ fn bad_episodes_fail_alone_and_good_ones_land() {
 
     // Repair one episode: only the failed units run again, and it lands.
     std::fs::copy(episode_path(&g1(), 1), episode_path(&root, 1)).unwrap();
-    let o = run(&[
-        "ingest",
-        "--config",
-        cfg.to_str().unwrap(),
-        "--out",
-        out.to_str().unwrap(),
-        "--no-progress",
-    ]);
+    let o = ingest(&cfg, &out, &[]);
     assert_eq!(o.status.code(), Some(2), "{}", text(&o));
     let m = shards::Manifest::load(&out).unwrap();
     assert_eq!(m.attrs["episodes"], 3);
@@ -187,14 +173,14 @@ fn broken_metadata_is_a_clear_fatal_error() {
     std::fs::write(root.join("meta/info.json"), "{\"codebase_version\": \"v2.1\", \"fps\": ").unwrap();
     let cfg = g1_config(t.path(), &root, 100, 1000);
     let out = t.path().join("out");
-    let o = run(&["ingest", "--config", cfg.to_str().unwrap(), "--out", out.to_str().unwrap()]);
+    let o = ingest(&cfg, &out, &[]);
     assert_eq!(o.status.code(), Some(1));
     let e = String::from_utf8_lossy(&o.stderr);
     assert!(e.contains("meta/info.json") && e.contains("malformed JSON"), "{e}");
     assert!(!out.join("manifest.json").exists());
 
     std::fs::remove_file(root.join("meta/info.json")).unwrap();
-    let o = run(&["ingest", "--config", cfg.to_str().unwrap(), "--out", out.to_str().unwrap()]);
+    let o = ingest(&cfg, &out, &[]);
     assert_eq!(o.status.code(), Some(1));
     assert!(String::from_utf8_lossy(&o.stderr).contains("meta/info.json"));
 }

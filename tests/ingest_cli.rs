@@ -7,19 +7,6 @@ use std::time::{Duration, Instant};
 
 use common::*;
 
-fn ingest(cfg: &Path, out: &Path, extra: &[&str]) -> std::process::Output {
-    let mut args = vec![
-        "ingest",
-        "--config",
-        cfg.to_str().unwrap(),
-        "--out",
-        out.to_str().unwrap(),
-        "--no-progress",
-    ];
-    args.extend_from_slice(extra);
-    run(&args)
-}
-
 #[test]
 fn same_bytes_for_one_and_two_workers_and_resume_skips_everything() {
     let t = tempfile::tempdir().unwrap();

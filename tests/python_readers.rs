@@ -35,7 +35,7 @@ fn pyarrow_polars_and_numpy_agree_on_g1() {
     let t = tempfile::tempdir().unwrap();
     let cfg = g1_config(t.path(), &g1(), 10, 1500);
     let out = t.path().join("o");
-    let o = run(&["ingest", "--config", cfg.to_str().unwrap(), "--out", out.to_str().unwrap(), "--no-progress"]);
+    let o = ingest(&cfg, &out, &[]);
     assert!(o.status.success(), "{}", text(&o));
     check(&out, &g1(), "g1");
 }
@@ -45,7 +45,7 @@ fn pyarrow_polars_and_numpy_agree_on_so101_v3() {
     let t = tempfile::tempdir().unwrap();
     let out = t.path().join("o");
     let cfg = repo().join("configs/so101.toml");
-    let o = run(&["ingest", "--config", cfg.to_str().unwrap(), "--out", out.to_str().unwrap(), "--no-progress"]);
+    let o = ingest(&cfg, &out, &[]);
     assert!(o.status.success(), "{}", text(&o));
     check(&out, &repo().join("data/lerobot-v30-so101"), "so101");
 }

@@ -8,8 +8,10 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
-use jobs::{ErrorRecord, Executor, Job, JobError, JobReport, OutputFile, RunOptions, UnitContext,
-    UnitFailure, UnitOutput, UnitRecord, UnitSpec};
+use jobs::{
+    ErrorRecord, Executor, Job, JobError, JobReport, OutputFile, RunOptions, UnitContext,
+    UnitFailure, UnitOutput, UnitRecord, UnitSpec,
+};
 use serde::{Deserialize, Serialize};
 use serde_json::{json, Value};
 use shards::{InputFile, Manifest, RecordKind, ShardWriter, WrittenShard};
@@ -60,24 +62,25 @@ impl IngestPlan {
         for (si, src) in sources.iter().enumerate() {
             let mut group: Vec<&EpisodeRef> = Vec::new();
             let mut frames = 0u64;
-            let flush = |group: &mut Vec<&EpisodeRef>, frames: &mut u64, units: &mut Vec<UnitSpec>| {
-                if group.is_empty() {
-                    return;
-                }
-                let (a, b) = (group[0].index, group[group.len() - 1].index);
-                units.push(UnitSpec {
-                    id: units.len() as u32,
-                    label: format!("{} episodes {a}-{b}", src.name()),
-                    weight: *frames,
-                    payload: serde_json::to_value(UnitPayload {
-                        source: si,
-                        episodes: group.iter().map(|e| e.index).collect(),
-                    })
-                    .expect("payload serializes"),
-                });
-                group.clear();
-                *frames = 0;
-            };
+            let flush =
+                |group: &mut Vec<&EpisodeRef>, frames: &mut u64, units: &mut Vec<UnitSpec>| {
+                    if group.is_empty() {
+                        return;
+                    }
+                    let (a, b) = (group[0].index, group[group.len() - 1].index);
+                    units.push(UnitSpec {
+                        id: units.len() as u32,
+                        label: format!("{} episodes {a}-{b}", src.name()),
+                        weight: *frames,
+                        payload: serde_json::to_value(UnitPayload {
+                            source: si,
+                            episodes: group.iter().map(|e| e.index).collect(),
+                        })
+                        .expect("payload serializes"),
+                    });
+                    group.clear();
+                    *frames = 0;
+                };
             for e in src.episodes() {
                 if !group.is_empty() && frames + e.frames > cfg.units.frames_per_unit {
                     flush(&mut group, &mut frames, &mut units);
@@ -177,8 +180,20 @@ impl Job for StatsJob<'_> {
         let mut frames = 0u64;
         let (aslots, sslots) = (&self.plan.action_slots[si], &self.plan.state_slots[si]);
         src.read(&eps, &mut inputs, &mut |ep| {
-            acc.push_frames(src.embodiment(), Field::Action, &ep.action, ep.action_dim, aslots);
-            acc.push_frames(src.embodiment(), Field::State, &ep.state, ep.state_dim, sslots);
+            acc.push_frames(
+                src.embodiment(),
+                Field::Action,
+                &ep.action,
+                ep.action_dim,
+                aslots,
+            );
+            acc.push_frames(
+                src.embodiment(),
+                Field::State,
+                &ep.state,
+                ep.state_dim,
+                sslots,
+            );
             frames += ep.frames() as u64;
             ctx.add_items(ep.frames() as u64);
             Ok(())
@@ -206,7 +221,8 @@ impl Job for StatsJob<'_> {
         for d in done {
             let path = self.plan.out.join(&d.output.files[0].path);
             let bytes = std::fs::read(&path).map_err(|e| JobError::io(&path, e))?;
-            let part = StatsAcc::decode(&bytes, &path).map_err(|e| JobError::Commit(e.to_string()))?;
+            let part =
+                StatsAcc::decode(&bytes, &path).map_err(|e| JobError::Commit(e.to_string()))?;
             all.merge(&part);
         }
         let file = all.finish();
@@ -328,7 +344,9 @@ impl Job for ChunkJob<'_> {
                 .write(&builder.finish())
                 .map_err(|e| UnitFailure::new(e.to_string()))?;
         }
-        let written = writer.finish().map_err(|e| UnitFailure::new(e.to_string()))?;
+        let written = writer
+            .finish()
+            .map_err(|e| UnitFailure::new(e.to_string()))?;
         Ok(UnitOutput {
             files: written
                 .iter()
@@ -352,10 +370,16 @@ impl Job for ChunkJob<'_> {
     fn commit(&self, done: &[UnitRecord], failed: &[ErrorRecord]) -> Result<(), JobError> {
         let cfg = &self.plan.cfg;
         let schema = chunk_schema(cfg.chunk.horizon);
-        let mut m = Manifest::new(RecordKind::ActionChunks, shards::schema_fingerprint(&schema));
+        let mut m = Manifest::new(
+            RecordKind::ActionChunks,
+            shards::schema_fingerprint(&schema),
+        );
         let mut inputs: BTreeMap<String, InputFile> = BTreeMap::new();
         for src in &self.plan.sources {
-            for f in src.meta_inputs().map_err(|e| JobError::Commit(e.to_string()))? {
+            for f in src
+                .meta_inputs()
+                .map_err(|e| JobError::Commit(e.to_string()))?
+            {
                 inputs.insert(f.path.clone(), f);
             }
         }
@@ -380,7 +404,11 @@ impl Job for ChunkJob<'_> {
         attr(&mut m, "slots", json!(NUM_SLOTS));
         attr(&mut m, "slot_table", json!(SLOT_TABLE_VERSION));
         attr(&mut m, "slot_names", json!(slots::slot_names()));
-        attr(&mut m, "stats", json!({"file": STATS_FILE, "xxh3": self.stats_xxh3}));
+        attr(
+            &mut m,
+            "stats",
+            json!({"file": STATS_FILE, "xxh3": self.stats_xxh3}),
+        );
         attr(
             &mut m,
             "sources",
@@ -394,7 +422,9 @@ impl Job for ChunkJob<'_> {
             Value::Array(
                 failed
                     .iter()
-                    .map(|f| json!({"unit": f.unit, "label": f.label, "error": f.error.to_string()}))
+                    .map(
+                        |f| json!({"unit": f.unit, "label": f.label, "error": f.error.to_string()}),
+                    )
                     .collect(),
             ),
         );

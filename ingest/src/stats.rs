@@ -54,8 +54,8 @@ pub struct DimAcc {
 }
 
 impl DimAcc {
-    pub fn push(&mut self, x: f32) {
-        let xf = x as f64;
+    /// Welford's update of count, mean, M2, min and max.
+    fn add_moment(&mut self, xf: f64) {
         if self.count == 0 {
             self.min = xf;
             self.max = xf;
@@ -67,9 +67,39 @@ impl DimAcc {
         let d = xf - self.mean;
         self.mean += d / self.count as f64;
         self.m2 += d * (xf - self.mean);
+    }
+
+    pub fn push(&mut self, x: f32) {
+        let xf = x as f64;
+        self.add_moment(xf);
         let e = self.buckets.entry(bucket_of(x)).or_insert((0, 0.0));
         e.0 += 1;
         e.1 += xf;
+    }
+
+    /// Push many (bucket, value) pairs: moments in the given order (so the
+    /// result equals pushing one by one), histogram by sort + run-length, which
+    /// is far cheaper than one map update per value.
+    fn push_many(&mut self, items: &mut [(u32, f64)]) {
+        for &(_, xf) in items.iter() {
+            self.add_moment(xf);
+        }
+        // Stable sort: within a bucket, values are summed in input order, as
+        // `push` would.
+        items.sort_by_key(|&(k, _)| k);
+        let mut i = 0;
+        while i < items.len() {
+            let k = items[i].0;
+            let (mut c, mut s) = (0u64, 0f64);
+            while i < items.len() && items[i].0 == k {
+                c += 1;
+                s += items[i].1;
+                i += 1;
+            }
+            let e = self.buckets.entry(k).or_insert((0, 0.0));
+            e.0 += c;
+            e.1 += s;
+        }
     }
 
     pub fn merge(&mut self, o: &DimAcc) {
@@ -155,15 +185,19 @@ impl StatsAcc {
         if dim == 0 {
             return;
         }
+        let mut scratch: Vec<(u32, f64)> = Vec::with_capacity(data.len() / dim);
         for (d, slot) in slots.iter().enumerate() {
             let Some(slot) = slot else { continue };
             let acc = self
                 .dims
                 .entry((embodiment.to_string(), field, *slot))
                 .or_default();
-            for frame in data.chunks_exact(dim) {
-                acc.push(frame[d]);
-            }
+            scratch.clear();
+            scratch.extend(
+                data.chunks_exact(dim)
+                    .map(|f| (bucket_of(f[d]), f[d] as f64)),
+            );
+            acc.push_many(&mut scratch);
         }
     }
 
@@ -415,8 +449,7 @@ mod tests {
         let xs: Vec<f32> = (0..10_000)
             .map(|i| {
                 let t = i as f32 * 0.37;
-                (t.sin() * 1.7 + (t * 0.13).cos() * 0.4 + if i % 97 == 0 { 5.0 } else { 0.0 })
-                    as f32
+                t.sin() * 1.7 + (t * 0.13).cos() * 0.4 + if i % 97 == 0 { 5.0 } else { 0.0 }
             })
             .collect();
         let mut whole = DimAcc::default();
@@ -443,9 +476,24 @@ mod tests {
     }
 
     #[test]
+    fn batched_push_equals_single_pushes() {
+        let xs: Vec<f32> = (0..5000)
+            .map(|i| ((i * 7919) % 1000) as f32 * 0.013 - 3.0)
+            .collect();
+        let mut one = DimAcc::default();
+        xs.iter().for_each(|&x| one.push(x));
+        let mut many = DimAcc::default();
+        let mut items: Vec<(u32, f64)> = xs.iter().map(|&x| (bucket_of(x), x as f64)).collect();
+        many.push_many(&mut items);
+        assert_eq!(one, many);
+    }
+
+    #[test]
     fn discrete_values_are_exact_and_constants_normalize_to_zero() {
         let mut acc = StatsAcc::default();
-        let data: Vec<f32> = (0..200).flat_map(|i| [if i < 100 { 0.0 } else { 0.8 }, 0.25]).collect();
+        let data: Vec<f32> = (0..200)
+            .flat_map(|i| [if i < 100 { 0.0 } else { 0.8 }, 0.25])
+            .collect();
         acc.push_frames("e", Field::Action, &data, 2, &[Some(14), Some(15)]);
         let f = acc.finish();
         let s = &f.embodiments["e"].action;

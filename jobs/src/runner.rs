@@ -42,14 +42,16 @@ impl Default for RunOptions {
 
 fn plan_difference(old: &[UnitSpec], new: &[UnitSpec]) -> Option<String> {
     if old.len() != new.len() {
-        return Some(format!("{} units planned before, {} now", old.len(), new.len()));
+        return Some(format!(
+            "{} units planned before, {} now",
+            old.len(),
+            new.len()
+        ));
     }
-    old.iter().zip(new).find(|(a, b)| a != b).map(|(a, b)| {
-        format!(
-            "unit {} was {:?}, is now {:?}",
-            a.id, a.label, b.label
-        )
-    })
+    old.iter()
+        .zip(new)
+        .find(|(a, b)| a != b)
+        .map(|(a, b)| format!("unit {} was {:?}, is now {:?}", a.id, a.label, b.label))
 }
 
 /// A marker counts only if it was made under the current config and every
@@ -90,7 +92,10 @@ pub fn run(
                     changes: changes.join("; "),
                 });
             }
-            tracing::warn!("{}: config changed, --force: discarding earlier progress", job.kind());
+            tracing::warn!(
+                "{}: config changed, --force: discarding earlier progress",
+                job.kind()
+            );
             jd.reset()?;
             job.clear_outputs()?;
         }
@@ -160,17 +165,16 @@ pub fn run(
         let ctx = UnitContext {
             progress: &progress,
         };
-        let outcome = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
-            job.run_unit(unit, &ctx)
-        }))
-        .unwrap_or_else(|panic| {
-            let msg = panic
-                .downcast_ref::<String>()
-                .cloned()
-                .or_else(|| panic.downcast_ref::<&str>().map(|s| s.to_string()))
-                .unwrap_or_else(|| "unknown panic".into());
-            Err(UnitFailure::new(format!("internal error (panic): {msg}")))
-        });
+        let outcome =
+            std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| job.run_unit(unit, &ctx)))
+                .unwrap_or_else(|panic| {
+                    let msg = panic
+                        .downcast_ref::<String>()
+                        .cloned()
+                        .or_else(|| panic.downcast_ref::<&str>().map(|s| s.to_string()))
+                        .unwrap_or_else(|| "unknown panic".into());
+                    Err(UnitFailure::new(format!("internal error (panic): {msg}")))
+                });
         let written = match outcome {
             Ok(output) => {
                 let rows = output.rows;
@@ -184,7 +188,12 @@ pub fn run(
                 r
             }
             Err(error) => {
-                tracing::error!("{}: unit {} ({}) failed: {error}", job.kind(), unit.id, unit.label);
+                tracing::error!(
+                    "{}: unit {} ({}) failed: {error}",
+                    job.kind(),
+                    unit.id,
+                    unit.label
+                );
                 let n = failures.fetch_add(1, Ordering::SeqCst) + 1;
                 if opts.max_failures.is_some_and(|max| n > max) {
                     stop.store(true, Ordering::SeqCst);

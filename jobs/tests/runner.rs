@@ -110,9 +110,15 @@ fn failures_are_recorded_and_retried_and_success_is_not_redone() {
     assert!(r.committed && !r.success());
     assert_eq!(r.failed[0].unit, 3);
     let msg = r.failed[0].to_string();
-    assert!(msg.contains("input-3.bin") && msg.contains("record 3") && msg.contains("NaN"), "{msg}");
+    assert!(
+        msg.contains("input-3.bin") && msg.contains("record 3") && msg.contains("NaN"),
+        "{msg}"
+    );
     let st = jobs::status(&jd).unwrap();
-    assert_eq!((st.planned, st.done, st.failed.len(), st.pending), (10, 8, 2, 0));
+    assert_eq!(
+        (st.planned, st.done, st.failed.len(), st.pending),
+        (10, 8, 2, 0)
+    );
 
     // Fix the inputs; only the two failed units run again.
     job.bad.lock().unwrap().clear();
@@ -121,7 +127,10 @@ fn failures_are_recorded_and_retried_and_success_is_not_redone() {
     assert!(r.success());
     assert_eq!(job.runs.load(Ordering::SeqCst), 12);
     let all = std::fs::read_to_string(out.path().join("all.txt")).unwrap();
-    let expect: String = (0..10u64).map(|i| format!("{}\n", i * i)).collect::<String>() + "failed 0\n";
+    let expect: String = (0..10u64)
+        .map(|i| format!("{}\n", i * i))
+        .collect::<String>()
+        + "failed 0\n";
     assert_eq!(all, expect);
 }
 
@@ -129,18 +138,30 @@ fn failures_are_recorded_and_retried_and_success_is_not_redone() {
 fn changed_config_is_refused_with_a_diff_unless_forced() {
     let out = tempfile::tempdir().unwrap();
     let jd = out.path().join("_job");
-    jobs::run(&Squares::new(out.path(), 4, 1, vec![]), &jd, &LocalExecutor::new(1), &opts()).unwrap();
+    jobs::run(
+        &Squares::new(out.path(), 4, 1, vec![]),
+        &jd,
+        &LocalExecutor::new(1),
+        &opts(),
+    )
+    .unwrap();
     let changed = Squares::new(out.path(), 4, 2, vec![]);
     let err = jobs::run(&changed, &jd, &LocalExecutor::new(1), &opts()).unwrap_err();
     let msg = err.to_string();
-    assert!(msg.contains("scale: 1 -> 2") && msg.contains("--force"), "{msg}");
+    assert!(
+        msg.contains("scale: 1 -> 2") && msg.contains("--force"),
+        "{msg}"
+    );
     let forced = RunOptions {
         force: true,
         ..opts()
     };
     let r = jobs::run(&changed, &jd, &LocalExecutor::new(1), &forced).unwrap();
     assert_eq!((r.skipped, r.ran), (0, 4));
-    assert_eq!(std::fs::read_to_string(out.path().join("unit-3.txt")).unwrap(), "18\n");
+    assert_eq!(
+        std::fs::read_to_string(out.path().join("unit-3.txt")).unwrap(),
+        "18\n"
+    );
 }
 
 #[test]

@@ -205,7 +205,14 @@ mod tests {
 
     #[test]
     fn rejects_escaping_names() {
-        for n in ["../x.parquet", "/etc/passwd", "a/b.parquet", "..", "", ".hidden"] {
+        for n in [
+            "../x.parquet",
+            "/etc/passwd",
+            "a/b.parquet",
+            "..",
+            "",
+            ".hidden",
+        ] {
             assert!(check_shard_name(n).is_err(), "{n} accepted");
         }
         assert!(check_shard_name("u000001-000.parquet").is_ok());
@@ -220,10 +227,18 @@ mod tests {
         assert_eq!(m.shards[1].row_offset, 10);
         let mut bad = m.clone();
         bad.shards[1].row_offset = 9;
-        assert!(bad.validate(Path::new("m")).unwrap_err().to_string().contains("row_offset"));
+        assert!(bad
+            .validate(Path::new("m"))
+            .unwrap_err()
+            .to_string()
+            .contains("row_offset"));
         let mut bad = m.clone();
         bad.total_rows = 16;
-        assert!(bad.validate(Path::new("m")).unwrap_err().to_string().contains("total_rows"));
+        assert!(bad
+            .validate(Path::new("m"))
+            .unwrap_err()
+            .to_string()
+            .contains("total_rows"));
         let mut bad = m;
         bad.shards[0].file = "../a.parquet".into();
         assert!(bad.validate(Path::new("m")).is_err());

@@ -79,7 +79,10 @@ pub fn canonical_schema(schema: &Schema) -> String {
 
 /// `xxh3:<16 hex>` of the canonical schema text.
 pub fn schema_fingerprint(schema: &Schema) -> String {
-    format!("xxh3:{}", crate::xxh3_hex(canonical_schema(schema).as_bytes()))
+    format!(
+        "xxh3:{}",
+        crate::xxh3_hex(canonical_schema(schema).as_bytes())
+    )
 }
 
 #[cfg(test)]
@@ -97,14 +100,12 @@ mod tests {
                 false,
             ),
         ]);
-        let with_meta = a
-            .clone()
-            .with_metadata(std::collections::HashMap::from([("k".to_string(), "v".to_string())]));
+        let with_meta = a.clone().with_metadata(std::collections::HashMap::from([(
+            "k".to_string(),
+            "v".to_string(),
+        )]));
         assert_eq!(schema_fingerprint(&a), schema_fingerprint(&with_meta));
-        assert_eq!(
-            canonical_schema(&a),
-            "x:i64;v:fixed_list[4]<item:f32>"
-        );
+        assert_eq!(canonical_schema(&a), "x:i64;v:fixed_list[4]<item:f32>");
         let b = Schema::new(vec![Field::new("x", DataType::Int32, false)]);
         assert_ne!(schema_fingerprint(&a), schema_fingerprint(&b));
     }

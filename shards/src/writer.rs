@@ -10,10 +10,12 @@ use std::io::BufWriter;
 use std::path::{Path, PathBuf};
 
 use arrow_array::RecordBatch;
+use arrow_schema::DataType;
 use arrow_schema::SchemaRef;
 use parquet::arrow::ArrowWriter;
 use parquet::basic::{Compression, ZstdLevel};
-use parquet::file::properties::WriterProperties;
+use parquet::file::properties::{EnabledStatistics, WriterProperties};
+use parquet::schema::types::ColumnPath;
 use serde::{Deserialize, Serialize};
 
 use crate::fsio::{self, HashingWriter};
@@ -52,13 +54,19 @@ impl ShardLimits {
             return Err("max_rows must be at least 1".into());
         }
         if self.max_bytes < 4096 {
-            return Err(format!("max_bytes must be at least 4096, got {}", self.max_bytes));
+            return Err(format!(
+                "max_bytes must be at least 4096, got {}",
+                self.max_bytes
+            ));
         }
         if self.row_group_rows == 0 {
             return Err("row_group_rows must be at least 1".into());
         }
         if !(1..=22).contains(&self.zstd_level) {
-            return Err(format!("zstd_level must be in 1..=22, got {}", self.zstd_level));
+            return Err(format!(
+                "zstd_level must be in 1..=22, got {}",
+                self.zstd_level
+            ));
         }
         Ok(())
     }
@@ -104,10 +112,26 @@ impl ShardWriter {
         std::fs::create_dir_all(dir).map_err(|e| ShardError::io(dir, e))?;
         let level = ZstdLevel::try_new(limits.zstd_level)
             .map_err(|e| ShardError::Invalid(e.to_string()))?;
-        let props = WriterProperties::builder()
+        // Dictionaries pay off only for the repetitive string columns (dataset,
+        // embodiment, instruction); on float vectors the dictionary attempt
+        // costs more time than the whole zstd pass and never wins.
+        // Min/max statistics likewise help only on scalar columns (row-group
+        // pruning by episode or frame), not inside vectors.
+        let mut builder = WriterProperties::builder()
             .set_compression(Compression::ZSTD(level))
             .set_max_row_group_row_count(Some(limits.row_group_rows))
-            .build();
+            .set_dictionary_enabled(false)
+            .set_statistics_enabled(EnabledStatistics::None);
+        for f in schema.fields() {
+            let col = || ColumnPath::from(f.name().as_str());
+            if f.data_type().is_primitive() || matches!(f.data_type(), DataType::Utf8) {
+                builder = builder.set_column_statistics_enabled(col(), EnabledStatistics::Chunk);
+            }
+            if matches!(f.data_type(), DataType::Utf8) {
+                builder = builder.set_column_dictionary_enabled(col(), true);
+            }
+        }
+        let props = builder.build();
         Ok(ShardWriter {
             dir: dir.to_path_buf(),
             prefix: prefix.to_string(),
@@ -207,7 +231,7 @@ impl ShardWriter {
                 .map_err(|e| ShardError::parquet(&open.tmp, e))?;
             open.rows += take as u64;
             offset += take;
-            let at_rg_boundary = open.rows as usize % rg == 0;
+            let at_rg_boundary = (open.rows as usize).is_multiple_of(rg);
             if at_rg_boundary {
                 open.writer
                     .flush()

@@ -25,8 +25,13 @@ fn batch(start: i64, n: usize) -> RecordBatch {
     let ids: Vec<i64> = (start..start + n as i64).collect();
     let names: Vec<String> = ids.iter().map(|i| format!("row-{i}")).collect();
     let v = FixedSizeListArray::from_iter_primitive::<Float32Type, _, _>(
-        ids.iter()
-            .map(|&i| Some(vec![Some(i as f32), Some(i as f32 * 0.5), Some(-(i as f32))])),
+        ids.iter().map(|&i| {
+            Some(vec![
+                Some(i as f32),
+                Some(i as f32 * 0.5),
+                Some(-(i as f32)),
+            ])
+        }),
         3,
     );
     RecordBatch::try_new(
@@ -100,12 +105,21 @@ fn shards_respect_limits_and_support_random_access() {
     assert_eq!(part, (33..95).collect::<Vec<_>>());
     assert!(matches!(
         ds.row(200),
-        Err(ShardError::RowOutOfRange { row: 200, total: 200 })
+        Err(ShardError::RowOutOfRange {
+            row: 200,
+            total: 200
+        })
     ));
     // No temporaries survive a clean finish.
     let tmp = std::fs::read_dir(dir.path())
         .unwrap()
-        .filter(|e| e.as_ref().unwrap().path().extension().is_some_and(|x| x == "tmp"))
+        .filter(|e| {
+            e.as_ref()
+                .unwrap()
+                .path()
+                .extension()
+                .is_some_and(|x| x == "tmp")
+        })
         .count();
     assert_eq!(tmp, 0);
 }
@@ -120,7 +134,11 @@ fn byte_limit_closes_shards() {
         zstd_level: 1,
     };
     let m = write_dataset(dir.path(), 200, limits);
-    assert!(m.shards.len() > 1, "expected several shards, got {}", m.shards.len());
+    assert!(
+        m.shards.len() > 1,
+        "expected several shards, got {}",
+        m.shards.len()
+    );
     // Shards close only at row-group boundaries ...
     for s in &m.shards[..m.shards.len() - 1] {
         assert_eq!(s.rows % 32, 0, "{s:?}");

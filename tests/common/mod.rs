@@ -22,6 +22,20 @@ pub fn run(args: &[&str]) -> Output {
     pipeline().args(args).output().expect("pipeline runs")
 }
 
+/// `pipeline ingest --config CFG --out OUT --no-progress EXTRA...`
+pub fn ingest(cfg: &Path, out: &Path, extra: &[&str]) -> Output {
+    let mut args = vec![
+        "ingest",
+        "--config",
+        cfg.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--no-progress",
+    ];
+    args.extend_from_slice(extra);
+    run(&args)
+}
+
 pub fn text(o: &Output) -> String {
     format!(
         "status {:?}\nstdout:\n{}\nstderr:\n{}",

@@ -10,10 +10,12 @@
 use std::mem::take;
 use std::sync::Arc;
 
-use arrow_array::builder::{Float64Builder, Int64Builder, ListBuilder, StringBuilder, StructBuilder};
+use arrow_array::builder::{
+    Float64Builder, Int64Builder, ListBuilder, StringBuilder, StructBuilder,
+};
 use arrow_array::{
-    ArrayRef, BooleanArray, FixedSizeListArray, Float32Array, Float64Array, Int64Array, RecordBatch,
-    StringArray,
+    ArrayRef, BooleanArray, FixedSizeListArray, Float32Array, Float64Array, Int64Array,
+    RecordBatch, StringArray,
 };
 use arrow_schema::{DataType, Field, Fields, Schema, SchemaRef};
 
@@ -117,10 +119,20 @@ impl<'a> UnifiedEpisode<'a> {
         state_norm: Option<&Normalizer>,
     ) -> Self {
         let n = episode.frames();
-        let (action, action_mask) =
-            scatter(&episode.action, episode.action_dim, action_slots, Some(action_norm), n);
-        let (state, state_mask) =
-            scatter(&episode.state, episode.state_dim, state_slots, state_norm, n);
+        let (action, action_mask) = scatter(
+            &episode.action,
+            episode.action_dim,
+            action_slots,
+            Some(action_norm),
+            n,
+        );
+        let (state, state_mask) = scatter(
+            &episode.state,
+            episode.state_dim,
+            state_slots,
+            state_norm,
+            n,
+        );
         UnifiedEpisode {
             dataset,
             embodiment,
@@ -259,16 +271,26 @@ impl ChunkBatchBuilder {
     fn fixed_f32(values: Vec<f32>, n: usize) -> ArrayRef {
         let field = Arc::new(Field::new("item", DataType::Float32, false));
         Arc::new(
-            FixedSizeListArray::try_new(field, n as i32, Arc::new(Float32Array::from(values)), None)
-                .expect("lengths are multiples of n"),
+            FixedSizeListArray::try_new(
+                field,
+                n as i32,
+                Arc::new(Float32Array::from(values)),
+                None,
+            )
+            .expect("lengths are multiples of n"),
         )
     }
 
     fn fixed_bool(values: Vec<bool>, n: usize) -> ArrayRef {
         let field = Arc::new(Field::new("item", DataType::Boolean, false));
         Arc::new(
-            FixedSizeListArray::try_new(field, n as i32, Arc::new(BooleanArray::from(values)), None)
-                .expect("lengths are multiples of n"),
+            FixedSizeListArray::try_new(
+                field,
+                n as i32,
+                Arc::new(BooleanArray::from(values)),
+                None,
+            )
+            .expect("lengths are multiples of n"),
         )
     }
 

@@ -5,7 +5,8 @@
 
 use arrow_array::{
     Array, ArrayRef, FixedSizeListArray, Float32Array, Float64Array, Int32Array, Int64Array,
-    LargeListArray, ListArray, RecordBatch, StringArray, LargeStringArray, UInt32Array, UInt64Array,
+    LargeListArray, LargeStringArray, ListArray, RecordBatch, StringArray, UInt32Array,
+    UInt64Array,
 };
 use arrow_schema::DataType;
 
@@ -23,7 +24,10 @@ pub(crate) fn column<'a>(batch: &'a RecordBatch, name: &str) -> Result<&'a Array
 
 fn no_nulls(a: &dyn Array, name: &str) -> Result<(), String> {
     if a.null_count() > 0 {
-        return Err(format!("column {name:?} has {} null values", a.null_count()));
+        return Err(format!(
+            "column {name:?} has {} null values",
+            a.null_count()
+        ));
     }
     Ok(())
 }
@@ -53,7 +57,11 @@ pub(crate) fn push_f64(a: &ArrayRef, name: &str, out: &mut Vec<f64>) -> Result<(
             let l = any.downcast_ref::<FixedSizeListArray>().unwrap();
             push_f64(l.values(), name, out)?;
         }
-        other => return Err(format!("column {name:?} has type {other}, expected a float")),
+        other => {
+            return Err(format!(
+                "column {name:?} has type {other}, expected a float"
+            ))
+        }
     }
     Ok(())
 }
@@ -87,7 +95,11 @@ pub(crate) fn push_i64(a: &ArrayRef, name: &str, out: &mut Vec<i64>) -> Result<(
             let l = any.downcast_ref::<FixedSizeListArray>().unwrap();
             push_i64(l.values(), name, out)?;
         }
-        other => return Err(format!("column {name:?} has type {other}, expected an integer")),
+        other => {
+            return Err(format!(
+                "column {name:?} has type {other}, expected an integer"
+            ))
+        }
     }
     Ok(())
 }
@@ -174,14 +186,22 @@ fn push_matrix_rows(
             check_rows(&mut l.offsets().windows(2).map(|w| (w[1] - w[0]) as usize))?;
             let start = l.offsets()[0] as usize;
             let end = l.offsets()[l.len()] as usize;
-            Ok(push_flat_f32(&l.values().slice(start, end - start), name, out)?)
+            Ok(push_flat_f32(
+                &l.values().slice(start, end - start),
+                name,
+                out,
+            )?)
         }
         DataType::LargeList(_) => {
             let l = any.downcast_ref::<LargeListArray>().unwrap();
             check_rows(&mut l.offsets().windows(2).map(|w| (w[1] - w[0]) as usize))?;
             let start = l.offsets()[0] as usize;
             let end = l.offsets()[l.len()] as usize;
-            Ok(push_flat_f32(&l.values().slice(start, end - start), name, out)?)
+            Ok(push_flat_f32(
+                &l.values().slice(start, end - start),
+                name,
+                out,
+            )?)
         }
         DataType::Float32 | DataType::Float64 if dim == 1 => Ok(push_flat_f32(a, name, out)?),
         other => Err(RowErr::Whole(format!(
@@ -194,21 +214,30 @@ fn push_matrix_rows(
 pub(crate) fn strings(a: &ArrayRef, name: &str) -> Result<Vec<String>, String> {
     no_nulls(a.as_ref(), name)?;
     if let Some(s) = a.as_any().downcast_ref::<StringArray>() {
-        return Ok(s.iter().map(|v| v.unwrap_or_default().to_string()).collect());
+        return Ok(s
+            .iter()
+            .map(|v| v.unwrap_or_default().to_string())
+            .collect());
     }
     if let Some(s) = a.as_any().downcast_ref::<LargeStringArray>() {
-        return Ok(s.iter().map(|v| v.unwrap_or_default().to_string()).collect());
+        return Ok(s
+            .iter()
+            .map(|v| v.unwrap_or_default().to_string())
+            .collect());
     }
-    Err(format!("column {name:?} has type {}, expected strings", a.data_type()))
+    Err(format!(
+        "column {name:?} has type {}, expected strings",
+        a.data_type()
+    ))
 }
 
 /// A list-of-strings column's values.
 pub(crate) fn string_lists(a: &ArrayRef, name: &str) -> Result<Vec<Vec<String>>, String> {
-    let l = a
-        .as_any()
-        .downcast_ref::<ListArray>()
-        .ok_or_else(|| format!("column {name:?} has type {}, expected list<string>", a.data_type()))?;
-    (0..l.len())
-        .map(|i| strings(&l.value(i), name))
-        .collect()
+    let l = a.as_any().downcast_ref::<ListArray>().ok_or_else(|| {
+        format!(
+            "column {name:?} has type {}, expected list<string>",
+            a.data_type()
+        )
+    })?;
+    (0..l.len()).map(|i| strings(&l.value(i), name)).collect()
 }

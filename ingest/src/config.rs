@@ -33,6 +33,9 @@ pub struct IngestConfig {
 pub enum SourceKind {
     /// LeRobot v2.0/v2.1 or v3.0 (version read from `meta/info.json`).
     Lerobot,
+    /// Open X-Embodiment RLDS as written by TFDS (a version folder with
+    /// `dataset_info.json`, `features.json` and TFRecord files).
+    Rlds,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -58,6 +61,14 @@ pub struct SourceConfig {
     /// Instruction text used instead of the dataset's task strings.
     #[serde(default)]
     pub instruction: Option<String>,
+    /// Control rate (frames per second) for formats that do not record it
+    /// (required for `rlds`; LeRobot reads it from `meta/info.json`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub fps: Option<f64>,
+    /// Only the data files of this split (`rlds`: `<name>-<split>.tfrecord-*`;
+    /// default: every split).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub split: Option<String>,
 }
 
 /// Which dataset columns hold what.
@@ -72,6 +83,10 @@ pub struct ColumnMap {
     pub episode_index: String,
     /// Empty string: take the instruction from the episode metadata.
     pub task_index: String,
+    /// (`rlds`) The instruction feature; default `language_instruction`,
+    /// which finds `steps/language_instruction`.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub instruction: Option<String>,
 }
 
 impl Default for ColumnMap {
@@ -83,6 +98,7 @@ impl Default for ColumnMap {
             frame_index: "frame_index".into(),
             episode_index: "episode_index".into(),
             task_index: "task_index".into(),
+            instruction: None,
         }
     }
 }
@@ -133,8 +149,7 @@ impl Default for UnitConfig {
 fn valid_id(s: &str) -> bool {
     !s.is_empty()
         && s.len() <= 128
-        && s
-            .bytes()
+        && s.bytes()
             .all(|b| b.is_ascii_alphanumeric() || b == b'_' || b == b'-' || b == b'.')
 }
 
@@ -187,30 +202,98 @@ impl IngestConfig {
             if !valid_id(&s.name) {
                 return Err(err(
                     f("name"),
-                    format!("{:?} must be 1-128 letters, digits, '_', '-' or '.'", s.name),
+                    format!(
+                        "{:?} must be 1-128 letters, digits, '_', '-' or '.'",
+                        s.name
+                    ),
                 ));
             }
             if !names.insert(s.name.as_str()) {
-                return Err(err(f("name"), format!("{:?} is used by two sources", s.name)));
+                return Err(err(
+                    f("name"),
+                    format!("{:?} is used by two sources", s.name),
+                ));
             }
             if !valid_id(&s.embodiment) {
                 return Err(err(
                     f("embodiment"),
-                    format!("{:?} must be 1-128 letters, digits, '_', '-' or '.'", s.embodiment),
+                    format!(
+                        "{:?} must be 1-128 letters, digits, '_', '-' or '.'",
+                        s.embodiment
+                    ),
                 ));
             }
             if s.columns.action.is_empty() {
-                return Err(err(f("columns.action"), "the action column name is required"));
+                return Err(err(
+                    f("columns.action"),
+                    "the action column name is required",
+                ));
             }
             slots::resolve(&s.slots.action).map_err(|r| err(f("slots.action"), r))?;
             if s.slots.action.is_empty() {
-                return Err(err(f("slots.action"), "map at least one action dimension to a slot"));
+                return Err(err(
+                    f("slots.action"),
+                    "map at least one action dimension to a slot",
+                ));
             }
             if let Some(st) = &s.slots.state {
                 slots::resolve(st).map_err(|r| err(f("slots.state"), r))?;
             }
+            match s.kind {
+                SourceKind::Rlds => match s.fps {
+                    None => {
+                        return Err(err(
+                            f("fps"),
+                            "RLDS datasets do not record their control rate: set fps \
+                             (frames per second; BridgeData V2: 5)",
+                        ))
+                    }
+                    Some(v) if !(v > 0.0 && v.is_finite() && v <= 10_000.0) => {
+                        return Err(err(
+                            f("fps"),
+                            format!("must be a positive number of frames per second, got {v}"),
+                        ))
+                    }
+                    Some(_) => {}
+                },
+                SourceKind::Lerobot => {
+                    let only_rlds = [
+                        (
+                            "fps",
+                            s.fps.is_some(),
+                            "LeRobot datasets give fps in meta/info.json",
+                        ),
+                        (
+                            "split",
+                            s.split.is_some(),
+                            "LeRobot datasets have no splits",
+                        ),
+                        (
+                            "columns.instruction",
+                            s.columns.instruction.is_some(),
+                            "LeRobot datasets take the instruction from columns.task_index",
+                        ),
+                    ];
+                    for (name, set, why) in only_rlds {
+                        if set {
+                            return Err(err(f(name), format!("only for type = \"rlds\": {why}")));
+                        }
+                    }
+                }
+            }
+            if let Some(split) = &s.split {
+                if !valid_id(split) {
+                    return Err(err(
+                        f("split"),
+                        format!("{split:?} must be 1-128 letters, digits, '_', '-' or '.'"),
+                    ));
+                }
+            }
             if s.max_episodes == Some(0) {
-                return Err(err(f("max_episodes"), "must be at least 1 (omit it for all episodes)"));
+                return Err(err(
+                    f("max_episodes"),
+                    "must be at least 1 (omit it for all episodes)",
+                ));
             }
         }
         if !(1..=1024).contains(&self.chunk.horizon) {
@@ -257,14 +340,50 @@ slots.action = ["left_arm.0-6", "right_arm.0-6"]
     }
 
     #[test]
+    fn new_optional_fields_leave_old_configs_serializing_the_same() {
+        // Job configs are hashed from this JSON: fields a config does not
+        // use must not appear, or existing job folders would see a change.
+        let c = parse(OK).unwrap();
+        let v = serde_json::to_value(&c.sources[0]).unwrap();
+        assert!(v.get("fps").is_none() && v.get("split").is_none(), "{v}");
+        assert!(v["columns"].get("instruction").is_none(), "{v}");
+    }
+
+    #[test]
     fn errors_name_the_field() {
-        let e = parse(&format!("{OK}\n[chunk]\nhorizon = 0\n")).unwrap_err().to_string();
+        let e = parse(&format!("{OK}\n[chunk]\nhorizon = 0\n"))
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("chunk.horizon") && e.contains("got 0"), "{e}");
-        let e = parse(&OK.replace("left_arm.0-6", "left_arm.0-9")).unwrap_err().to_string();
-        assert!(e.contains("sources[0].slots.action") && e.contains("unknown slot"), "{e}");
-        let e = parse(&format!("{OK}\n[chunk]\nhorizn = 3\n")).unwrap_err().to_string();
+        let e = parse(&OK.replace("left_arm.0-6", "left_arm.0-9"))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("sources[0].slots.action") && e.contains("unknown slot"),
+            "{e}"
+        );
+        let e = parse(&format!("{OK}\n[chunk]\nhorizn = 3\n"))
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("horizn"), "{e}");
-        let e = parse(&OK.replace("\"g1\"", "\"g 1\"")).unwrap_err().to_string();
+        let e = parse(&format!("{OK}fps = 30\n")).unwrap_err().to_string();
+        assert!(
+            e.contains("sources[0].fps") && e.contains("meta/info.json"),
+            "{e}"
+        );
+        let rlds = OK.replace("\"lerobot\"", "\"rlds\"");
+        let e = parse(&rlds).unwrap_err().to_string();
+        assert!(e.contains("sources[0].fps") && e.contains("set fps"), "{e}");
+        let e = parse(&format!("{rlds}fps = -5\n")).unwrap_err().to_string();
+        assert!(e.contains("sources[0].fps") && e.contains("got -5"), "{e}");
+        let c = parse(&format!("{rlds}fps = 5\nsplit = \"train\"\n")).unwrap();
+        assert_eq!(
+            (c.sources[0].fps, c.sources[0].split.as_deref()),
+            (Some(5.0), Some("train"))
+        );
+        let e = parse(&OK.replace("\"g1\"", "\"g 1\""))
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("sources[0].name"), "{e}");
     }
 }

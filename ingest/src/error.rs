@@ -25,6 +25,15 @@ pub enum IngestError {
         frame: Option<usize>,
         reason: String,
     },
+    /// A record of a multi-record file (TFRecord): the record index within
+    /// the file and, where known, the episode it holds.
+    #[error("{path}: record {record}{}: {reason}", episode.map(|e| format!(" (episode {e})")).unwrap_or_default())]
+    Record {
+        path: PathBuf,
+        record: u64,
+        episode: Option<i64>,
+        reason: String,
+    },
     #[error("config: {field}: {reason}")]
     Config { field: String, reason: String },
     #[error(transparent)]
@@ -67,6 +76,19 @@ impl IngestError {
                 record: Some(match frame {
                     Some(f) => format!("episode {episode}, frame {f}"),
                     None => format!("episode {episode}"),
+                }),
+                reason: reason.clone(),
+            },
+            IngestError::Record {
+                path,
+                record,
+                episode,
+                reason,
+            } => jobs::UnitFailure {
+                file: Some(path.display().to_string()),
+                record: Some(match episode {
+                    Some(e) => format!("record {record} (episode {e})"),
+                    None => format!("record {record}"),
                 }),
                 reason: reason.clone(),
             },

@@ -49,14 +49,12 @@ pub struct LeRobot {
 
 fn read_json(path: &Path) -> Result<Value, IngestError> {
     let text = std::fs::read(path).map_err(|e| IngestError::io(path, e))?;
-    serde_json::from_slice(&text).map_err(|e| IngestError::meta(path, format!("malformed JSON: {e}")))
+    serde_json::from_slice(&text)
+        .map_err(|e| IngestError::meta(path, format!("malformed JSON: {e}")))
 }
 
 /// Expand a LeRobot path template (`{episode_index:06d}`, `{video_key}`).
-pub(crate) fn format_template(
-    template: &str,
-    vars: &[(&str, Value)],
-) -> Result<String, String> {
+pub(crate) fn format_template(template: &str, vars: &[(&str, Value)]) -> Result<String, String> {
     let mut out = String::new();
     let mut rest = template;
     while let Some(open) = rest.find('{') {
@@ -75,7 +73,9 @@ pub(crate) fn format_template(
         match (value, spec) {
             (Value::String(s), "") => out.push_str(s),
             (Value::Number(n), spec) => {
-                let v = n.as_i64().ok_or_else(|| format!("field {name:?} is not an integer"))?;
+                let v = n
+                    .as_i64()
+                    .ok_or_else(|| format!("field {name:?} is not an integer"))?;
                 let width = spec
                     .strip_prefix('0')
                     .and_then(|s| s.strip_suffix('d'))
@@ -121,10 +121,12 @@ fn feature(info: &Value, key: &str, path: &Path) -> Result<Option<Feature>, Inge
         .ok_or_else(|| IngestError::meta(path, format!("features.{key}.shape is missing")))?;
     let mut dim = 1usize;
     for s in shape {
-        dim *= s
-            .as_u64()
-            .ok_or_else(|| IngestError::meta(path, format!("features.{key}.shape is not a list of integers")))?
-            as usize;
+        dim *= s.as_u64().ok_or_else(|| {
+            IngestError::meta(
+                path,
+                format!("features.{key}.shape is not a list of integers"),
+            )
+        })? as usize;
     }
     let mut names = Vec::new();
     if let Some(n) = f.get("names") {
@@ -174,11 +176,16 @@ impl LeRobot {
             .get("fps")
             .and_then(|v| v.as_f64())
             .filter(|f| *f > 0.0 && f.is_finite())
-            .ok_or_else(|| IngestError::meta(&info_path, "fps is missing or not a positive number"))?;
+            .ok_or_else(|| {
+                IngestError::meta(&info_path, "fps is missing or not a positive number")
+            })?;
         let action = feature(&info, &cfg.columns.action, &info_path)?.ok_or_else(|| {
             IngestError::meta(
                 &info_path,
-                format!("features has no {:?} (sources.columns.action)", cfg.columns.action),
+                format!(
+                    "features has no {:?} (sources.columns.action)",
+                    cfg.columns.action
+                ),
             )
         })?;
         let state = if cfg.columns.state.is_empty() {
@@ -231,8 +238,15 @@ impl LeRobot {
             .and_then(|v| v.as_str())
             .ok_or_else(|| IngestError::meta(&info_path, "data_path is missing"))?
             .to_string();
-        let video_path = info.get("video_path").and_then(|v| v.as_str()).map(String::from);
-        let chunks_size = info.get("chunks_size").and_then(|v| v.as_i64()).unwrap_or(1000).max(1);
+        let video_path = info
+            .get("video_path")
+            .and_then(|v| v.as_str())
+            .map(String::from);
+        let chunks_size = info
+            .get("chunks_size")
+            .and_then(|v| v.as_i64())
+            .unwrap_or(1000)
+            .max(1);
 
         let mut meta_files = vec![info_path.clone()];
         let (tasks, meta) = match version {
@@ -310,12 +324,20 @@ impl LeRobot {
         let mut tasks = BTreeMap::new();
         let tasks_path = root.join("meta/tasks.jsonl");
         if tasks_path.exists() {
-            let text = std::fs::read_to_string(&tasks_path).map_err(|e| IngestError::io(&tasks_path, e))?;
-            for (i, line) in text.lines().enumerate().filter(|(_, l)| !l.trim().is_empty()) {
+            let text = std::fs::read_to_string(&tasks_path)
+                .map_err(|e| IngestError::io(&tasks_path, e))?;
+            for (i, line) in text
+                .lines()
+                .enumerate()
+                .filter(|(_, l)| !l.trim().is_empty())
+            {
                 let v: Value = serde_json::from_str(line).map_err(|e| {
                     IngestError::meta(&tasks_path, format!("line {}: malformed JSON: {e}", i + 1))
                 })?;
-                match (v.get("task_index").and_then(|x| x.as_i64()), v.get("task").and_then(|x| x.as_str())) {
+                match (
+                    v.get("task_index").and_then(|x| x.as_i64()),
+                    v.get("task").and_then(|x| x.as_str()),
+                ) {
                     (Some(idx), Some(t)) => {
                         tasks.insert(idx, t.to_string());
                     }
@@ -332,20 +354,31 @@ impl LeRobot {
         let ep_path = root.join("meta/episodes.jsonl");
         let text = std::fs::read_to_string(&ep_path).map_err(|e| IngestError::io(&ep_path, e))?;
         let mut meta = BTreeMap::new();
-        for (i, line) in text.lines().enumerate().filter(|(_, l)| !l.trim().is_empty()) {
+        for (i, line) in text
+            .lines()
+            .enumerate()
+            .filter(|(_, l)| !l.trim().is_empty())
+        {
             let v: Value = serde_json::from_str(line).map_err(|e| {
                 IngestError::meta(&ep_path, format!("line {}: malformed JSON: {e}", i + 1))
             })?;
-            let idx = v.get("episode_index").and_then(|x| x.as_i64()).ok_or_else(|| {
-                IngestError::meta(&ep_path, format!("line {}: episode_index missing", i + 1))
-            })?;
+            let idx = v
+                .get("episode_index")
+                .and_then(|x| x.as_i64())
+                .ok_or_else(|| {
+                    IngestError::meta(&ep_path, format!("line {}: episode_index missing", i + 1))
+                })?;
             let length = v.get("length").and_then(|x| x.as_u64()).ok_or_else(|| {
                 IngestError::meta(&ep_path, format!("line {}: length missing", i + 1))
             })?;
             let ep_tasks: Vec<String> = v
                 .get("tasks")
                 .and_then(|t| t.as_array())
-                .map(|a| a.iter().filter_map(|x| x.as_str().map(String::from)).collect())
+                .map(|a| {
+                    a.iter()
+                        .filter_map(|x| x.as_str().map(String::from))
+                        .collect()
+                })
                 .unwrap_or_default();
             let chunk = idx / chunks_size;
             let vars = |key: &str| {
@@ -434,7 +467,10 @@ impl LeRobot {
         }
         files.sort();
         if files.is_empty() {
-            return Err(IngestError::meta(&ep_dir, "no episode metadata parquet files"));
+            return Err(IngestError::meta(
+                &ep_dir,
+                "no episode metadata parquet files",
+            ));
         }
         let mut meta = BTreeMap::new();
         for path in files {
@@ -570,14 +606,29 @@ impl LeRobot {
             .map_err(|r| bad(r, 0, &[]))?;
             let m = |r: String| bad(r, 0, &ep);
             let mut ts = Vec::new();
-            push_f64(column(b, &cols.timestamp).map_err(m)?, &cols.timestamp, &mut ts).map_err(m)?;
+            push_f64(
+                column(b, &cols.timestamp).map_err(m)?,
+                &cols.timestamp,
+                &mut ts,
+            )
+            .map_err(m)?;
             let mut action = Vec::new();
-            push_matrix(column(b, &cols.action).map_err(m)?, &cols.action, self.action_dim, &mut action)
-                .map_err(|(row, r)| bad(r, row, &ep))?;
+            push_matrix(
+                column(b, &cols.action).map_err(m)?,
+                &cols.action,
+                self.action_dim,
+                &mut action,
+            )
+            .map_err(|(row, r)| bad(r, row, &ep))?;
             let mut state = Vec::new();
             if self.state_dim > 0 {
-                push_matrix(column(b, &cols.state).map_err(m)?, &cols.state, self.state_dim, &mut state)
-                    .map_err(|(row, r)| bad(r, row, &ep))?;
+                push_matrix(
+                    column(b, &cols.state).map_err(m)?,
+                    &cols.state,
+                    self.state_dim,
+                    &mut state,
+                )
+                .map_err(|(row, r)| bad(r, row, &ep))?;
             }
             let mut task = Vec::new();
             if use_task_col {
@@ -589,7 +640,8 @@ impl LeRobot {
                 if let Some(a) = acc.get_mut(e) {
                     a.ts.push(ts[row]);
                     let ad = self.action_dim;
-                    a.action.extend_from_slice(&action[row * ad..(row + 1) * ad]);
+                    a.action
+                        .extend_from_slice(&action[row * ad..(row + 1) * ad]);
                     let sd = self.state_dim;
                     a.state.extend_from_slice(&state[row * sd..(row + 1) * sd]);
                     if let Some(t) = task.get(row) {
@@ -601,7 +653,9 @@ impl LeRobot {
         }
         tracing::debug!("{}: {rows_seen} rows", path.display());
         for e in wanted {
-            let a = acc.remove(&e.index).expect("initialized for every wanted episode");
+            let a = acc
+                .remove(&e.index)
+                .expect("initialized for every wanted episode");
             let meta = &self.meta[&e.index];
             let err = |reason: String| IngestError::Episode {
                 path: path.clone(),
@@ -749,11 +803,15 @@ mod tests {
     fn templates() {
         let v = format_template(
             "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet",
-            &[("episode_chunk", Value::from(1)), ("episode_index", Value::from(1042))],
+            &[
+                ("episode_chunk", Value::from(1)),
+                ("episode_index", Value::from(1042)),
+            ],
         )
         .unwrap();
         assert_eq!(v, "data/chunk-001/episode_001042.parquet");
-        let v = format_template("videos/{video_key}/x", &[("video_key", Value::from("cam"))]).unwrap();
+        let v =
+            format_template("videos/{video_key}/x", &[("video_key", Value::from("cam"))]).unwrap();
         assert_eq!(v, "videos/cam/x");
         assert!(format_template("{nope}", &[]).is_err());
         assert!(format_template("{a", &[]).is_err());

@@ -9,14 +9,19 @@ mod chunk;
 mod columns;
 mod config;
 mod error;
+mod example_proto;
 mod job;
 mod lerobot;
+mod rlds;
 pub mod slots;
 mod source;
 pub mod stats;
+pub mod tfrecord;
 
 pub use chunk::{chunk_schema, ChunkBatchBuilder, UnifiedEpisode};
-pub use config::{ChunkConfig, ColumnMap, IngestConfig, SlotMap, SourceConfig, SourceKind, UnitConfig};
+pub use config::{
+    ChunkConfig, ColumnMap, IngestConfig, SlotMap, SourceConfig, SourceKind, UnitConfig,
+};
 pub use error::IngestError;
 pub use job::{compute_stats, ingest, IngestOutcome, IngestPlan, JOBS_DIR, STATS_FILE};
 pub use source::{open_source, Episode, EpisodeRef, Segment, Source, VideoStream};

@@ -11,16 +11,32 @@ pub const SLOT_TABLE_VERSION: &str = "v1";
 
 /// (group, count, meaning) — expanded to `group.0 .. group.{count-1}`.
 const GROUPS: &[(&str, usize, &str)] = &[
-    ("left_arm", 7, "left arm joint positions, shoulder to wrist (rad)"),
-    ("right_arm", 7, "right arm joint positions, shoulder to wrist (rad)"),
+    (
+        "left_arm",
+        7,
+        "left arm joint positions, shoulder to wrist (rad)",
+    ),
+    (
+        "right_arm",
+        7,
+        "right arm joint positions, shoulder to wrist (rad)",
+    ),
     ("left_gripper", 1, "left parallel gripper opening"),
     ("right_gripper", 1, "right parallel gripper opening"),
     ("left_hand", 6, "left dexterous hand joints"),
     ("right_hand", 6, "right dexterous hand joints"),
     ("left_ee_pos", 3, "left end-effector position x, y, z (m)"),
-    ("left_ee_quat", 4, "left end-effector orientation quaternion x, y, z, w"),
+    (
+        "left_ee_quat",
+        4,
+        "left end-effector orientation quaternion x, y, z, w",
+    ),
     ("right_ee_pos", 3, "right end-effector position x, y, z (m)"),
-    ("right_ee_quat", 4, "right end-effector orientation quaternion x, y, z, w"),
+    (
+        "right_ee_quat",
+        4,
+        "right end-effector orientation quaternion x, y, z, w",
+    ),
     ("head", 2, "head yaw, pitch"),
     ("waist", 2, "waist pitch, lift"),
     ("base", 3, "mobile base velocity vx, vy, wz"),
@@ -124,10 +140,19 @@ mod tests {
 
     #[test]
     fn resolves_ranges_and_skips() {
-        let r = resolve(&["right_arm.0-2".into(), "skip".into(), "right_gripper.0".into()]).unwrap();
+        let r = resolve(&[
+            "right_arm.0-2".into(),
+            "skip".into(),
+            "right_gripper.0".into(),
+        ])
+        .unwrap();
         assert_eq!(r, vec![Some(7), Some(8), Some(9), None, Some(15)]);
-        assert!(resolve(&["left_arm.0-7".into()]).unwrap_err().contains("unknown slot"));
-        assert!(resolve(&["head.0".into(), "head.0".into()]).unwrap_err().contains("twice"));
+        assert!(resolve(&["left_arm.0-7".into()])
+            .unwrap_err()
+            .contains("unknown slot"));
+        assert!(resolve(&["head.0".into(), "head.0".into()])
+            .unwrap_err()
+            .contains("twice"));
         assert!(resolve(&["head.1-0".into()]).is_err());
     }
 }

@@ -132,7 +132,10 @@ impl Episode {
                 .iter()
                 .any(|&i| i as usize >= self.instructions.len())
         {
-            return Err(bad(None, "per-frame instruction table is inconsistent".into()));
+            return Err(bad(
+                None,
+                "per-frame instruction table is inconsistent".into(),
+            ));
         }
         Ok(())
     }
@@ -166,5 +169,6 @@ pub trait Source: Send + Sync {
 pub fn open_source(cfg: &crate::SourceConfig) -> Result<Box<dyn Source>, IngestError> {
     match cfg.kind {
         crate::SourceKind::Lerobot => Ok(Box::new(crate::lerobot::LeRobot::open(cfg)?)),
+        crate::SourceKind::Rlds => Ok(Box::new(crate::rlds::Rlds::open(cfg)?)),
     }
 }

@@ -9,6 +9,8 @@ source scripts/env.sh
 missing=()
 command -v cc >/dev/null 2>&1 || missing+=(build-essential)
 command -v pkg-config >/dev/null 2>&1 || missing+=(pkg-config)
+# libhdf5 (headers + pkg-config file) for the ingest crate's HDF5 sources.
+{ pkg-config --exists hdf5 2>/dev/null || dpkg -s libhdf5-dev >/dev/null 2>&1; } || missing+=(libhdf5-dev)
 python3 -c "import venv, ensurepip" >/dev/null 2>&1 || missing+=(python3-venv)
 if [ ${#missing[@]} -gt 0 ]; then
   echo "setup: installing ${missing[*]}" >&2
@@ -20,7 +22,7 @@ if ! command -v cargo >/dev/null 2>&1; then
   echo "setup: a Rust toolchain (cargo, rustc >= 1.91) is required: https://rustup.rs" >&2
   exit 1
 fi
-if ! "$PIPELINE_PYTHON" -c "import numpy, pyarrow, polars" >/dev/null 2>&1; then
+if ! "$PIPELINE_PYTHON" -c "import numpy, pyarrow, polars, h5py" >/dev/null 2>&1; then
   echo "setup: creating Python venv $PIPELINE_VENV" >&2
   rm -rf "$PIPELINE_VENV"
   python3 -m venv "$PIPELINE_VENV"

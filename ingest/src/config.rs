@@ -36,6 +36,13 @@ pub enum SourceKind {
     /// Open X-Embodiment RLDS as written by TFDS (a version folder with
     /// `dataset_info.json`, `features.json` and TFRecord files).
     Rlds,
+    /// AgiBot World raw release (Alpha/Beta): `task_info/task_<id>.json`,
+    /// `proprio_stats/<task>/<episode>/proprio_stats.h5`, videos and camera
+    /// parameters (see `agibot.rs`).
+    Agibot,
+    /// ALOHA / ACT-style HDF5 (`episode_N.hdf5` in one folder): ALOHA,
+    /// Mobile ALOHA, AgileX Cobot Magic / Piper, ARX X7s (see `aloha.rs`).
+    Aloha,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -51,6 +58,9 @@ pub struct SourceConfig {
     pub embodiment: String,
     #[serde(default)]
     pub columns: ColumnMap,
+    /// Required, except for `agibot`, where it is derived from the key
+    /// tables in `sources.agibot` (see `resolve_derived`).
+    #[serde(default)]
     pub slots: SlotMap,
     /// Only these episode indices (default: all).
     #[serde(default)]
@@ -62,13 +72,160 @@ pub struct SourceConfig {
     #[serde(default)]
     pub instruction: Option<String>,
     /// Control rate (frames per second) for formats that do not record it
-    /// (required for `rlds`; LeRobot reads it from `meta/info.json`).
+    /// (required for `rlds`; LeRobot reads it from `meta/info.json`;
+    /// optional for `agibot` (default 30) and `aloha` (default 50, ARX X7s 60)).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub fps: Option<f64>,
     /// Only the data files of this split (`rlds`: `<name>-<split>.tfrecord-*`;
     /// default: every split).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub split: Option<String>,
+    /// (`agibot`) Options of the AgiBot World reader; defaults filled in by
+    /// `resolve_derived`, so the job config records the key tables used.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub agibot: Option<AgibotOptions>,
+    /// (`aloha`) Options of the ALOHA / ARX / AgileX HDF5 reader.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub aloha: Option<AlohaOptions>,
+}
+
+/// One HDF5 dataset and the unified slots its per-frame values fill, in
+/// row-major order of the dataset's trailing dimensions (`(N,2,3)` gives
+/// left x, y, z, right x, y, z).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct KeySlots {
+    /// Dataset path inside the file, e.g. `action/joint/position`.
+    pub key: String,
+    /// Slot names, ranges or `skip`, one per value of a frame.
+    pub slots: Vec<String>,
+    /// (actions) The dataset listing the frame of every command row;
+    /// default: `index` beside `key` (`action/joint/index`). Used when it
+    /// exists and is non-empty.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub index: Option<String>,
+}
+
+impl KeySlots {
+    fn new(key: &str, slots: &[&str]) -> Self {
+        KeySlots {
+            key: key.into(),
+            slots: slots.iter().map(|s| s.to_string()).collect(),
+            index: None,
+        }
+    }
+}
+
+/// Component order of the quaternions in a file.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum QuatOrder {
+    Xyzw,
+    Wxyz,
+}
+
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct AgibotOptions {
+    /// Only these task ids (`task_info/task_<id>.json`; default: all).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub tasks: Option<Vec<i64>>,
+    /// Component order of `*/end/orientation` (default `xyzw`). Never
+    /// guessed from the data.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub quat_order: Option<QuatOrder>,
+    /// Unit of `*/effector/position` (differs between releases); recorded in
+    /// the manifest's source description, not converted.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub gripper_unit: Option<String>,
+    /// Append the episode's `init_scene_text` to the instruction, after a
+    /// newline (default false: the instruction is `task_name`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub scene_text: Option<bool>,
+    /// Action datasets and their slots, concatenated in this order
+    /// (default: [`AgibotOptions::default_action`]).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub action: Option<Vec<KeySlots>>,
+    /// State datasets and their slots (default: [`AgibotOptions::default_state`]).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub state: Option<Vec<KeySlots>>,
+}
+
+impl AgibotOptions {
+    /// AgiBot G1 with parallel grippers: 7 + 7 arm joints, then the two
+    /// gripper commands.
+    pub fn default_action() -> Vec<KeySlots> {
+        vec![
+            KeySlots::new("action/joint/position", &["left_arm.0-6", "right_arm.0-6"]),
+            KeySlots::new(
+                "action/effector/position",
+                &["left_gripper.0", "right_gripper.0"],
+            ),
+        ]
+    }
+
+    /// AgiBot G1 state: arm joints, grippers, and both end-effector poses.
+    pub fn default_state() -> Vec<KeySlots> {
+        vec![
+            KeySlots::new("state/joint/position", &["left_arm.0-6", "right_arm.0-6"]),
+            KeySlots::new(
+                "state/effector/position",
+                &["left_gripper.0", "right_gripper.0"],
+            ),
+            KeySlots::new(
+                "state/end/position",
+                &["left_ee_pos.0-2", "right_ee_pos.0-2"],
+            ),
+            KeySlots::new(
+                "state/end/orientation",
+                &["left_ee_quat.0-3", "right_ee_quat.0-3"],
+            ),
+        ]
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum AlohaVariant {
+    /// ALOHA / Mobile ALOHA / AgileX: 14-D qpos and action, 50 Hz default.
+    Aloha,
+    /// ARX X7s: 16-D state and action, `eef` and base arrays, 60 Hz default.
+    ArxX7s,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ActionSource {
+    /// The file's action dataset (`columns.action`).
+    Recorded,
+    /// action_t = state_{t+k} (k = `future_steps`); the last k frames hold
+    /// the final state. For recordings whose `action` is a copy of `qpos`.
+    FutureState,
+}
+
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct AlohaOptions {
+    /// Default `aloha`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub variant: Option<AlohaVariant>,
+    /// Where actions come from (default `recorded`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub action: Option<ActionSource>,
+    /// k of `future_state` (default 1).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub future_steps: Option<usize>,
+    /// Datasets whose per-frame values are appended to each action row
+    /// (e.g. `/base_action`), mapped by the trailing `slots.action` entries.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub action_append: Option<Vec<String>>,
+    /// The same for the state (e.g. `/observations/robot_base`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub state_append: Option<Vec<String>>,
+    /// Camera names under `/observations/images`, in the row order of
+    /// `/compress_len` (default: the file's cameras in name order).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub cameras: Option<Vec<String>>,
 }
 
 /// Which dataset columns hold what.
@@ -104,7 +261,7 @@ impl Default for ColumnMap {
 }
 
 /// Unified slots filled by each input dimension, in order (see `slots`).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct SlotMap {
     pub action: Vec<String>,
@@ -146,6 +303,52 @@ impl Default for UnitConfig {
     }
 }
 
+/// The slot lists an AgiBot source's key tables stand for: every entry's
+/// slots expanded to single names and concatenated. With `quat_order =
+/// "wxyz"`, a run `X_ee_quat.0, .1, .2, .3` inside one entry names the four
+/// components in file order, so it becomes `X_ee_quat.3, .0, .1, .2` (the
+/// slot table is x, y, z, w): the data is never reordered, only routed.
+pub(crate) fn agibot_slots(i: usize, o: &AgibotOptions) -> Result<SlotMap, IngestError> {
+    let names = slots::slot_names();
+    let wxyz = o.quat_order == Some(QuatOrder::Wxyz);
+    let expand = |what: &str, table: &[KeySlots]| -> Result<Vec<String>, IngestError> {
+        let mut out = Vec::new();
+        for (j, e) in table.iter().enumerate() {
+            let idx = slots::resolve(&e.slots).map_err(|r| {
+                IngestError::config(format!("sources[{i}].agibot.{what}[{j}].slots"), r)
+            })?;
+            let mut v: Vec<String> = idx
+                .iter()
+                .map(|x| x.map_or("skip".to_string(), |k| names[k].clone()))
+                .collect();
+            if wxyz {
+                let mut p = 0;
+                while p + 4 <= v.len() {
+                    let group = v[p].strip_suffix(".0").filter(|g| g.ends_with("_ee_quat"));
+                    match group {
+                        Some(g) if (1..4).all(|c| v[p + c] == format!("{g}.{c}")) => {
+                            let g = g.to_string();
+                            for (c, slot) in [3, 0, 1, 2].into_iter().enumerate() {
+                                v[p + c] = format!("{g}.{slot}");
+                            }
+                            p += 4;
+                        }
+                        _ => p += 1,
+                    }
+                }
+            }
+            out.extend(v);
+        }
+        Ok(out)
+    };
+    let action = expand("action", o.action.as_deref().unwrap_or(&[]))?;
+    let state = expand("state", o.state.as_deref().unwrap_or(&[]))?;
+    Ok(SlotMap {
+        action,
+        state: Some(state),
+    })
+}
+
 fn valid_id(s: &str) -> bool {
     !s.is_empty()
         && s.len() <= 128
@@ -162,6 +365,7 @@ impl IngestConfig {
             reason: e.to_string(),
         })?;
         cfg.resolve_paths(base);
+        cfg.resolve_derived()?;
         cfg.validate()?;
         Ok(cfg)
     }
@@ -170,6 +374,27 @@ impl IngestConfig {
         let text = std::fs::read_to_string(path).map_err(|e| IngestError::io(path, e))?;
         let base = path.parent().unwrap_or(Path::new("."));
         Self::from_toml(&text, path, base)
+    }
+
+    /// Fill in what a source derives from its other fields: for `agibot`,
+    /// the default key tables and quaternion order, and `slots` from the
+    /// tables (so the job config records exactly what was used). Idempotent;
+    /// `validate` checks that `slots` still matches the tables.
+    pub fn resolve_derived(&mut self) -> Result<(), IngestError> {
+        for (i, s) in self.sources.iter_mut().enumerate() {
+            if s.kind != SourceKind::Agibot {
+                continue;
+            }
+            let o = s.agibot.get_or_insert_with(Default::default);
+            o.quat_order.get_or_insert(QuatOrder::Xyzw);
+            o.action.get_or_insert_with(AgibotOptions::default_action);
+            o.state.get_or_insert_with(AgibotOptions::default_state);
+            let derived = agibot_slots(i, o)?;
+            if s.slots == SlotMap::default() {
+                s.slots = derived;
+            }
+        }
+        Ok(())
     }
 
     fn resolve_paths(&mut self, base: &Path) {
@@ -239,7 +464,96 @@ impl IngestConfig {
             if let Some(st) = &s.slots.state {
                 slots::resolve(st).map_err(|r| err(f("slots.state"), r))?;
             }
+            let fps_ok = |v: f64| v > 0.0 && v.is_finite() && v <= 10_000.0;
+            if s.kind != SourceKind::Agibot && s.agibot.is_some() {
+                return Err(err(f("agibot"), "only for type = \"agibot\""));
+            }
+            if s.kind != SourceKind::Aloha && s.aloha.is_some() {
+                return Err(err(f("aloha"), "only for type = \"aloha\""));
+            }
+            if matches!(s.kind, SourceKind::Agibot | SourceKind::Aloha) {
+                if let Some(v) = s.fps.filter(|v| !fps_ok(*v)) {
+                    return Err(err(
+                        f("fps"),
+                        format!("must be a positive number of frames per second, got {v}"),
+                    ));
+                }
+                if s.split.is_some() {
+                    return Err(err(f("split"), "only for type = \"rlds\""));
+                }
+                if s.columns.instruction.is_some() {
+                    return Err(err(
+                        f("columns.instruction"),
+                        "only for type = \"rlds\" (set sources.instruction for a fixed text)",
+                    ));
+                }
+            }
             match s.kind {
+                SourceKind::Agibot => {
+                    if s.columns != ColumnMap::default() {
+                        return Err(err(
+                            f("columns"),
+                            "AgiBot datasets are mapped by key with sources.agibot.action and \
+                             sources.agibot.state ([{key, slots}] tables); leave \
+                             [sources.columns] out",
+                        ));
+                    }
+                    let mut o = s.agibot.clone().unwrap_or_default();
+                    o.action.get_or_insert_with(AgibotOptions::default_action);
+                    o.state.get_or_insert_with(AgibotOptions::default_state);
+                    for (what, table) in [("action", &o.action), ("state", &o.state)] {
+                        for (j, e) in table.iter().flatten().enumerate() {
+                            if e.key.is_empty() || e.slots.is_empty() {
+                                return Err(err(
+                                    f(&format!("agibot.{what}[{j}]")),
+                                    "needs a key and at least one slot",
+                                ));
+                            }
+                        }
+                    }
+                    if agibot_slots(i, &o)? != s.slots {
+                        return Err(err(
+                            f("slots"),
+                            "for type = \"agibot\" the slots come from the key tables \
+                             sources.agibot.action and sources.agibot.state: leave \
+                             [sources.slots] out",
+                        ));
+                    }
+                }
+                SourceKind::Aloha => {
+                    let o = s.aloha.clone().unwrap_or_default();
+                    if s.instruction.is_none() {
+                        return Err(err(
+                            f("instruction"),
+                            "ALOHA-style HDF5 files carry no task text: set the instruction",
+                        ));
+                    }
+                    let future = o.action == Some(ActionSource::FutureState);
+                    if future && s.columns.state.is_empty() {
+                        return Err(err(
+                            f("aloha.action"),
+                            "\"future_state\" needs a state (columns.state)",
+                        ));
+                    }
+                    match o.future_steps {
+                        Some(_) if !future => {
+                            return Err(err(
+                                f("aloha.future_steps"),
+                                "only with aloha.action = \"future_state\"",
+                            ))
+                        }
+                        Some(0) => return Err(err(f("aloha.future_steps"), "must be at least 1")),
+                        _ => {}
+                    }
+                    if o.state_append.as_ref().is_some_and(|a| !a.is_empty())
+                        && s.columns.state.is_empty()
+                    {
+                        return Err(err(
+                            f("aloha.state_append"),
+                            "needs a state (columns.state) to append to",
+                        ));
+                    }
+                }
                 SourceKind::Rlds => match s.fps {
                     None => {
                         return Err(err(
@@ -248,7 +562,7 @@ impl IngestConfig {
                              (frames per second; BridgeData V2: 5)",
                         ))
                     }
-                    Some(v) if !(v > 0.0 && v.is_finite() && v <= 10_000.0) => {
+                    Some(v) if !fps_ok(v) => {
                         return Err(err(
                             f("fps"),
                             format!("must be a positive number of frames per second, got {v}"),
@@ -346,7 +660,111 @@ slots.action = ["left_arm.0-6", "right_arm.0-6"]
         let c = parse(OK).unwrap();
         let v = serde_json::to_value(&c.sources[0]).unwrap();
         assert!(v.get("fps").is_none() && v.get("split").is_none(), "{v}");
+        assert!(v.get("agibot").is_none() && v.get("aloha").is_none(), "{v}");
         assert!(v["columns"].get("instruction").is_none(), "{v}");
+    }
+
+    const AGIBOT: &str = r#"
+[[sources]]
+name = "agi"
+type = "agibot"
+path = "data/agibot"
+embodiment = "agibot_g1"
+"#;
+
+    #[test]
+    fn agibot_slots_come_from_the_default_key_tables() {
+        let c = parse(AGIBOT).unwrap();
+        let s = &c.sources[0];
+        let o = s.agibot.as_ref().unwrap();
+        assert_eq!(
+            o.action.as_deref(),
+            Some(&AgibotOptions::default_action()[..])
+        );
+        assert_eq!(o.quat_order, Some(QuatOrder::Xyzw));
+        assert_eq!(s.slots.action.len(), 16);
+        assert_eq!(s.slots.action[14], "left_gripper.0");
+        let st = s.slots.state.as_ref().unwrap();
+        assert_eq!(st.len(), 30);
+        assert_eq!(
+            &st[22..26],
+            [
+                "left_ee_quat.0",
+                "left_ee_quat.1",
+                "left_ee_quat.2",
+                "left_ee_quat.3"
+            ]
+        );
+        // Idempotent: validating the resolved config again passes.
+        c.validate().unwrap();
+    }
+
+    #[test]
+    fn agibot_wxyz_routes_w_to_slot_3_and_explicit_slots_are_refused() {
+        let c = parse(&format!("{AGIBOT}agibot.quat_order = \"wxyz\"\n")).unwrap();
+        let st = c.sources[0].slots.state.clone().unwrap();
+        assert_eq!(
+            &st[22..26],
+            [
+                "left_ee_quat.3",
+                "left_ee_quat.0",
+                "left_ee_quat.1",
+                "left_ee_quat.2"
+            ]
+        );
+        assert_eq!(
+            &st[26..30],
+            [
+                "right_ee_quat.3",
+                "right_ee_quat.0",
+                "right_ee_quat.1",
+                "right_ee_quat.2"
+            ]
+        );
+        let e = parse(&format!("{AGIBOT}slots.action = [\"left_arm.0-6\"]\n"))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("sources[0].slots") && e.contains("key tables"),
+            "{e}"
+        );
+        let bad = format!(
+            "{AGIBOT}agibot.action = [{{ key = \"action/joint/position\", slots = [\"left_arm.0-9\"] }}]\n"
+        );
+        let e = parse(&bad).unwrap_err().to_string();
+        assert!(
+            e.contains("sources[0].agibot.action[0].slots") && e.contains("unknown slot"),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn aloha_options_are_checked() {
+        let aloha = OK.replace("\"lerobot\"", "\"aloha\"");
+        let e = parse(&aloha).unwrap_err().to_string();
+        assert!(e.contains("sources[0].instruction"), "{e}");
+        let aloha = format!("{aloha}instruction = \"pick\"\n");
+        parse(&aloha).unwrap();
+        let e = parse(&format!("{aloha}aloha.future_steps = 2\n"))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("sources[0].aloha.future_steps"), "{e}");
+        let c = parse(&format!(
+            "{aloha}aloha.action = \"future_state\"\naloha.future_steps = 2\n"
+        ))
+        .unwrap();
+        assert_eq!(c.sources[0].aloha.as_ref().unwrap().future_steps, Some(2));
+        let e = parse(&format!("{OK}aloha.variant = \"aloha\"\n"))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("sources[0].aloha") && e.contains("only for type"),
+            "{e}"
+        );
+        let e = parse(&format!("{aloha}split = \"train\"\n"))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("sources[0].split"), "{e}");
     }
 
     #[test]

@@ -5,11 +5,14 @@
 //! writing, resumable job execution — is shared, so a chunk means the same
 //! thing whichever format it came from.
 
+mod agibot;
+mod aloha;
 mod chunk;
 mod columns;
 mod config;
 mod error;
 mod example_proto;
+mod hdf5util;
 mod job;
 mod lerobot;
 mod rlds;
@@ -20,7 +23,8 @@ pub mod tfrecord;
 
 pub use chunk::{chunk_schema, ChunkBatchBuilder, UnifiedEpisode};
 pub use config::{
-    ChunkConfig, ColumnMap, IngestConfig, SlotMap, SourceConfig, SourceKind, UnitConfig,
+    ActionSource, AgibotOptions, AlohaOptions, AlohaVariant, ChunkConfig, ColumnMap, IngestConfig,
+    KeySlots, QuatOrder, SlotMap, SourceConfig, SourceKind, UnitConfig,
 };
 pub use error::IngestError;
 pub use job::{compute_stats, ingest, IngestOutcome, IngestPlan, JOBS_DIR, STATS_FILE};

@@ -170,5 +170,7 @@ pub fn open_source(cfg: &crate::SourceConfig) -> Result<Box<dyn Source>, IngestE
     match cfg.kind {
         crate::SourceKind::Lerobot => Ok(Box::new(crate::lerobot::LeRobot::open(cfg)?)),
         crate::SourceKind::Rlds => Ok(Box::new(crate::rlds::Rlds::open(cfg)?)),
+        crate::SourceKind::Agibot => Ok(Box::new(crate::agibot::Agibot::open(cfg)?)),
+        crate::SourceKind::Aloha => Ok(Box::new(crate::aloha::Aloha::open(cfg)?)),
     }
 }

@@ -1,0 +1,680 @@
+//! HDF5 sources through the `pipeline` binary: AgiBot World (`agibot`) and
+//! ALOHA / ARX X7s (`aloha`), on fixtures that tests/fixtures/
+//! make_hdf5_fixtures.py builds from the bundled real G1 trajectories and
+//! BridgeData JPEGs (see tests/fixtures/README.md), plus damaged variants.
+
+mod common;
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::sync::OnceLock;
+
+use arrow_array::{
+    Array, BooleanArray, FixedSizeListArray, Float32Array, Int64Array, ListArray, RecordBatch,
+    StringArray, StructArray,
+};
+use common::*;
+
+fn python() -> PathBuf {
+    let p = std::env::var_os("PIPELINE_PYTHON")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| repo().join(".venv/bin/python"));
+    assert!(
+        p.exists(),
+        "{} not found: the HDF5 fixtures are built with h5py from the project venv; run \
+         scripts/test.sh (it creates the venv) or set PIPELINE_PYTHON",
+        p.display()
+    );
+    p
+}
+
+/// The fixtures, built once per test binary into a temporary folder.
+fn fixtures() -> &'static Path {
+    static DIR: OnceLock<tempfile::TempDir> = OnceLock::new();
+    DIR.get_or_init(|| {
+        let t = tempfile::tempdir().unwrap();
+        let o = std::process::Command::new(python())
+            .arg(repo().join("tests/fixtures/make_hdf5_fixtures.py"))
+            .arg(t.path())
+            .output()
+            .expect("fixture script runs");
+        assert!(
+            o.status.success() && t.path().join("DONE").exists(),
+            "tests/fixtures/make_hdf5_fixtures.py failed (is h5py installed in the venv? \
+             run scripts/setup.sh)\n{}",
+            text(&o)
+        );
+        t
+    })
+    .path()
+}
+
+/// A committed config with its fixture paths pointed at the built fixtures.
+fn config_from(dir: &Path, committed: &str, extra: &[(&str, &str)]) -> PathBuf {
+    let mut cfg = std::fs::read_to_string(repo().join("configs").join(committed)).unwrap();
+    cfg = cfg.replace(
+        "\"../out/fixtures/hdf5/",
+        &format!("\"{}/", fixtures().display()),
+    );
+    for (a, b) in extra {
+        assert!(cfg.contains(a), "{a:?} not in {committed}");
+        cfg = cfg.replace(a, b);
+    }
+    let p = dir.join(committed);
+    std::fs::write(&p, cfg).unwrap();
+    p
+}
+
+fn write_config(dir: &Path, text: &str) -> PathBuf {
+    let p = dir.join("cfg.toml");
+    std::fs::write(
+        &p,
+        text.replace("FIXTURES", &fixtures().display().to_string()),
+    )
+    .unwrap();
+    p
+}
+
+fn col<'a, T: 'static>(b: &'a RecordBatch, name: &str) -> &'a T {
+    b.column_by_name(name)
+        .unwrap()
+        .as_any()
+        .downcast_ref::<T>()
+        .unwrap()
+}
+
+#[derive(Debug, Clone)]
+struct Row {
+    dataset: String,
+    episode: i64,
+    start: i64,
+    instruction: String,
+    subtask: Option<String>,
+    skill: Option<String>,
+    /// H x 49, normalized
+    actions: Vec<f32>,
+    action_mask: Vec<bool>,
+    state: Vec<f32>,
+    /// (camera, path, frame_index)
+    video: Vec<(String, String, i64)>,
+}
+
+fn rows(dir: &Path) -> Vec<Row> {
+    let ds = shards::ShardDataset::open(dir).unwrap();
+    let mut out = Vec::new();
+    for b in ds.iter() {
+        let b = b.unwrap();
+        let dset = col::<StringArray>(&b, "dataset");
+        let ep = col::<Int64Array>(&b, "episode_index");
+        let st = col::<Int64Array>(&b, "start_frame");
+        let ins = col::<StringArray>(&b, "instruction");
+        let sub = col::<StringArray>(&b, "subtask");
+        let skill = col::<StringArray>(&b, "skill");
+        let acts = col::<FixedSizeListArray>(&b, "actions");
+        let amask = col::<FixedSizeListArray>(&b, "action_mask");
+        let state = col::<FixedSizeListArray>(&b, "state");
+        let vid = col::<ListArray>(&b, "video");
+        let f32s = |l: &FixedSizeListArray, r: usize| -> Vec<f32> {
+            let v = l.value(r);
+            v.as_any()
+                .downcast_ref::<Float32Array>()
+                .unwrap()
+                .values()
+                .to_vec()
+        };
+        for r in 0..b.num_rows() {
+            let v = vid.value(r);
+            let v = v.as_any().downcast_ref::<StructArray>().unwrap();
+            let cam = v.column(0).as_any().downcast_ref::<StringArray>().unwrap();
+            let path = v.column(1).as_any().downcast_ref::<StringArray>().unwrap();
+            let fi = v.column(2).as_any().downcast_ref::<Int64Array>().unwrap();
+            let m = amask.value(r);
+            let m = m.as_any().downcast_ref::<BooleanArray>().unwrap();
+            out.push(Row {
+                dataset: dset.value(r).to_string(),
+                episode: ep.value(r),
+                start: st.value(r),
+                instruction: ins.value(r).to_string(),
+                subtask: (!sub.is_null(r)).then(|| sub.value(r).to_string()),
+                skill: (!skill.is_null(r)).then(|| skill.value(r).to_string()),
+                actions: f32s(acts, r),
+                action_mask: (0..m.len()).map(|i| m.value(i)).collect(),
+                state: f32s(state, r),
+                video: (0..v.len())
+                    .map(|i| {
+                        (
+                            cam.value(i).to_string(),
+                            path.value(i).to_string(),
+                            fi.value(i),
+                        )
+                    })
+                    .collect(),
+            });
+        }
+    }
+    out
+}
+
+fn slot(name: &str) -> usize {
+    ingest::slots::slot_index(name).unwrap()
+}
+
+/// Raw value of a normalized one (FORMAT.md inverse).
+fn denorm(stats: &ingest::StatsFile, emb: &str, field: &str, name: &str, y: f32) -> f64 {
+    let e = &stats.embodiments[emb];
+    let list = if field == "action" {
+        &e.action
+    } else {
+        &e.state
+    };
+    let s = &list.iter().find(|s| s.slot == name).unwrap().stats;
+    (y as f64 + 1.0) / 2.0 * (s.q99 - s.q01) + s.q01
+}
+
+fn failed_lines(o: &std::process::Output) -> Vec<String> {
+    String::from_utf8_lossy(&o.stdout)
+        .lines()
+        .filter(|l| l.contains("FAILED"))
+        .map(String::from)
+        .collect()
+}
+
+#[test]
+fn agibot_fixture_ingests_subtasks_held_commands_and_provenance() {
+    let t = tempfile::tempdir().unwrap();
+    let cfg = config_from(t.path(), "agibot-fixture.toml", &[]);
+    let out = t.path().join("o");
+    let o = ingest(&cfg, &out, &[]);
+    assert_eq!(o.status.code(), Some(0), "{}", text(&o));
+    let v = run(&["shards", "verify", out.to_str().unwrap()]);
+    assert!(v.status.success(), "{}", text(&v));
+
+    // G1 episodes 0-2 (479 + 393 + 343 frames) and 3-4; stride 1.
+    let m = shards::Manifest::load(&out).unwrap();
+    assert_eq!(m.attrs["episodes"], 5);
+    let frames = m.attrs["frames"].as_u64().unwrap();
+    assert_eq!(m.total_rows, frames);
+    let srcs = m.attrs["sources"].as_array().unwrap();
+    assert_eq!(srcs[0]["frames"], 479 + 393 + 343);
+    assert_eq!(
+        (srcs[0]["type"].as_str(), srcs[0]["gripper_unit"].as_str()),
+        (Some("agibot"), Some("closure 0-1"))
+    );
+    assert_eq!(srcs[1]["quat_order"], "wxyz");
+    // The wxyz source routes each file's w (component 0) to *_ee_quat.3.
+    let hand_state: Vec<&str> = srcs[1]["state_slots"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|s| s.as_str().unwrap())
+        .collect();
+    assert_eq!(
+        &hand_state[26..30],
+        [
+            "left_ee_quat.3",
+            "left_ee_quat.0",
+            "left_ee_quat.1",
+            "left_ee_quat.2"
+        ]
+    );
+
+    // Provenance: each HDF5 file and camera parameter file read, and the
+    // task JSONs; the skipped task (999, not downloaded) is absent.
+    let inputs: Vec<&str> = m
+        .provenance
+        .inputs
+        .iter()
+        .map(|i| i.path.as_str())
+        .collect();
+    let h5 = "agibot_gripper/proprio_stats/327/648641/proprio_stats.h5";
+    assert!(inputs.contains(&h5), "{inputs:?}");
+    let bytes =
+        std::fs::read(fixtures().join("agibot/proprio_stats/327/648641/proprio_stats.h5")).unwrap();
+    let rec = m.provenance.inputs.iter().find(|i| i.path == h5).unwrap();
+    assert_eq!(
+        (rec.bytes, rec.xxh3.as_str()),
+        (bytes.len() as u64, shards::xxh3_hex(&bytes).as_str())
+    );
+    assert!(
+        inputs.contains(&"agibot_gripper/parameters/327/648641/camera/head_intrinsic_params.json")
+    );
+    assert!(inputs.contains(&"agibot_gripper/task_info/task_327.json"));
+    assert!(inputs.contains(&"agibot_hands/task_info/task_351.json"));
+    assert!(!inputs.iter().any(|p| p.contains("999")));
+
+    let rows = rows(&out);
+    let at = |ep: i64, s: i64| {
+        rows.iter()
+            .find(|r| r.episode == ep && r.start == s)
+            .unwrap()
+    };
+    // Sub-tasks: thirds of the episode, text and skill at each chunk's first frame.
+    let n = 479i64;
+    assert_eq!(
+        at(648640, 0).subtask.as_deref(),
+        Some("Reach for the yellow bottle.")
+    );
+    assert_eq!(at(648640, 0).skill.as_deref(), Some("Reach"));
+    assert_eq!(at(648640, n / 3 - 1).skill.as_deref(), Some("Reach"));
+    assert_eq!(
+        at(648640, n / 3).subtask.as_deref(),
+        Some("Grasp the yellow bottle.")
+    );
+    assert_eq!(at(648640, n / 3).skill.as_deref(), Some("Pick"));
+    assert_eq!(at(648640, n - 1).skill.as_deref(), Some("Lift"));
+    let task = "Pick up the yellow bottle on the table.";
+    assert_eq!(at(648640, 5).instruction, task);
+    // scene_text = true on the hands source.
+    assert_eq!(
+        at(700100, 0).instruction,
+        format!("{task}\nA yellow bottle stands on a white table in front of the robot.")
+    );
+    // One video stream per mp4, frame index = frame.
+    let v = &at(648641, 40).video;
+    let cams: Vec<&str> = v.iter().map(|x| x.0.as_str()).collect();
+    assert_eq!(cams, ["hand_left_color", "hand_right_color", "head_color"]);
+    assert_eq!(
+        (v[2].1.as_str(), v[2].2),
+        ("observations/327/648641/videos/head_color.mp4", 40)
+    );
+
+    // Held commands: episode 648641 has joint commands at frames 2, 5, 8, ...
+    // Frames 0-4 all hold command 0 (sent at frame 2; frames 0-1 precede
+    // the first command), frame 5 holds the next one.
+    const S: usize = 49;
+    let c = at(648641, 0);
+    let arm = |step: usize| -> Vec<f32> { (0..14).map(|k| c.actions[step * S + k]).collect() };
+    for step in 1..5 {
+        assert_eq!(arm(step), arm(0), "step {step}");
+    }
+    assert_ne!(arm(5), arm(4));
+    assert_eq!(arm(6), arm(5));
+    assert_eq!(arm(7), arm(5));
+    // The short gripper index holds values over runs of frames.
+    let grip: Vec<f32> = (0..30)
+        .map(|s| c.actions[s * S + slot("left_gripper.0")])
+        .collect();
+    let changes = grip.windows(2).filter(|w| w[0] != w[1]).count();
+    assert!(changes < 29, "{grip:?}");
+
+    // Statistics: the unified quaternion w (slot .3) is the large component
+    // in both sources, whatever order the file stored it in.
+    let stats = ingest::StatsFile::load(&out.join("stats.json")).unwrap();
+    for emb in ["agibot_g1_gripper", "agibot_g1_hands"] {
+        let e = &stats.embodiments[emb];
+        let q = |n: &str| e.state.iter().find(|s| s.slot == n).unwrap().stats.mean;
+        assert!(
+            q("left_ee_quat.3") > q("left_ee_quat.0").abs() && q("left_ee_quat.3") > 0.5,
+            "{emb}: w {} x {}",
+            q("left_ee_quat.3"),
+            q("left_ee_quat.0")
+        );
+    }
+    let hands = &stats.embodiments["agibot_g1_hands"];
+    assert_eq!(hands.action.len(), 26);
+
+    // Same bytes with 2 workers.
+    let out2 = t.path().join("o2");
+    let o = ingest(&cfg, &out2, &["--workers", "2"]);
+    assert_eq!(o.status.code(), Some(0), "{}", text(&o));
+    assert_same_dataset(&out, &out2);
+}
+
+#[test]
+fn aloha_and_x7s_fixtures_ingest_with_image_refs_and_future_state_actions() {
+    let t = tempfile::tempdir().unwrap();
+    let cfg = config_from(t.path(), "aloha-fixture.toml", &[]);
+    let out = t.path().join("o");
+    let o = ingest(&cfg, &out, &[]);
+    assert_eq!(o.status.code(), Some(0), "{}", text(&o));
+    // future_state: no "action equals state" warning.
+    assert!(
+        !String::from_utf8_lossy(&o.stderr).contains("equals"),
+        "{}",
+        text(&o)
+    );
+    let m = shards::Manifest::load(&out).unwrap();
+    // ALOHA: float64 raw images, float32 padded JPEG + compress_len with
+    // over-long image arrays, float64 padded JPEG without compress_len;
+    // X7s: two 16-D episodes.
+    assert_eq!(m.attrs["episodes"], 5);
+    assert_eq!(m.attrs["failed_units"].as_array().unwrap().len(), 0);
+    let srcs = m.attrs["sources"].as_array().unwrap();
+    assert_eq!(
+        (srcs[0]["fps"].as_f64(), srcs[1]["fps"].as_f64()),
+        (Some(50.0), Some(60.0))
+    );
+    assert_eq!(srcs[1]["action_source"], "future_state");
+    assert_eq!(srcs[1]["codebase_version"], "arx_x7s");
+
+    let rows = rows(&out);
+    let at = |d: &str, ep: i64, s: i64| {
+        rows.iter()
+            .find(|r| r.dataset == d && r.episode == ep && r.start == s)
+            .unwrap()
+    };
+    // Image references: <file>#/observations/images/<cam>, frame index = step.
+    for ep in 0..3 {
+        let r = at("aloha", ep, 17);
+        let cams: Vec<&str> = r.video.iter().map(|v| v.0.as_str()).collect();
+        assert_eq!(
+            cams,
+            ["cam_high", "cam_low", "cam_left_wrist", "cam_right_wrist"]
+        );
+        assert_eq!(
+            (r.video[0].1.as_str(), r.video[0].2),
+            (
+                format!("episode_{ep}.hdf5#/observations/images/cam_high").as_str(),
+                17
+            )
+        );
+    }
+    // Over-long image arrays are trimmed: chunks only for qpos frames.
+    let last = rows
+        .iter()
+        .filter(|r| r.dataset == "aloha" && r.episode == 1)
+        .map(|r| r.start)
+        .max()
+        .unwrap();
+    let g1_len = |ep: usize| -> i64 {
+        let l = std::fs::read_to_string(g1().join("meta/episodes.jsonl")).unwrap();
+        let v: serde_json::Value = serde_json::from_str(l.lines().nth(ep).unwrap()).unwrap();
+        v["length"].as_i64().unwrap()
+    };
+    assert_eq!(last, g1_len(11) - 1);
+    // /base_action appended: base.0 and base.2 are in the action mask.
+    let r = at("aloha", 0, 0);
+    assert!(r.action_mask[slot("base.0")] && r.action_mask[slot("base.2")]);
+    assert!(!r.action_mask[slot("base.1")] && !r.action_mask[slot("left_arm.6")]);
+
+    // X7s future state, k = 3: the action at frame t is the state at t + 3
+    // (in raw units), and the last 3 frames hold the final state.
+    let stats = ingest::StatsFile::load(&out.join("stats.json")).unwrap();
+    let x = |s: i64| at("arx_x7s", 0, s);
+    for name in ["left_arm.2", "right_gripper.0", "right_arm.6"] {
+        let k = slot(name);
+        for s in [0i64, 10, 50] {
+            let a = denorm(&stats, "arx_x7s", "action", name, x(s).actions[k]);
+            let st = denorm(&stats, "arx_x7s", "state", name, x(s + 3).state[k]);
+            assert!(
+                (a - st).abs() < 1e-3 * (1.0 + st.abs()),
+                "{name} t={s}: {a} vs {st}"
+            );
+        }
+    }
+    let n = g1_len(13);
+    let tail = x(n - 4);
+    const S: usize = 49;
+    let k = slot("left_arm.2");
+    assert_eq!(tail.actions[k], tail.actions[S + k]);
+    assert_eq!(tail.actions[S + k], tail.actions[3 * S + k]);
+}
+
+#[test]
+fn aloha_action_copied_from_state_warns_in_recorded_mode() {
+    let t = tempfile::tempdir().unwrap();
+    let cfg = write_config(
+        t.path(),
+        r#"
+[[sources]]
+name = "x7s"
+type = "aloha"
+path = "FIXTURES/arx-x7s"
+embodiment = "arx_x7s"
+instruction = "pick"
+aloha.variant = "arx_x7s"
+slots.action = ["left_arm.0-6", "left_gripper.0", "right_arm.0-6", "right_gripper.0"]
+"#,
+    );
+    let o = ingest(&cfg, &t.path().join("o"), &[]);
+    assert_eq!(o.status.code(), Some(0), "{}", text(&o));
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        e.contains("/action equals /observations/qpos") && e.contains("future_state"),
+        "{}",
+        text(&o)
+    );
+    assert_eq!(e.matches("equals").count(), 1, "once per source\n{e}");
+}
+
+/// Run a bad-fixture config (one episode per unit) and check the partial
+/// result: exit 2, `landed` episodes committed, and each failed episode's
+/// FAILED lines containing all of its expected fragments.
+fn assert_partial<S: AsRef<str>>(
+    cfg: &Path,
+    out: &Path,
+    landed: u64,
+    expect: &BTreeMap<i64, Vec<S>>,
+) {
+    let o = ingest(cfg, out, &[]);
+    assert_eq!(o.status.code(), Some(2), "{}", text(&o));
+    let m = shards::Manifest::load(out).unwrap();
+    assert_eq!(m.attrs["episodes"].as_u64(), Some(landed), "{}", text(&o));
+    assert_eq!(
+        m.attrs["failed_units"].as_array().unwrap().len(),
+        expect.len(),
+        "{:#}",
+        m.attrs["failed_units"]
+    );
+    let v = run(&["shards", "verify", out.to_str().unwrap()]);
+    assert!(v.status.success(), "{}", text(&v));
+    let lines = failed_lines(&o);
+    for (ep, frags) in expect {
+        let mine: Vec<&String> = lines
+            .iter()
+            .filter(|l| l.contains(&format!("episode {ep}")) && l.contains(&format!(" {ep}-{ep}")))
+            .collect();
+        assert_eq!(mine.len(), 2, "episode {ep}: one line per pass\n{lines:#?}");
+        for l in mine {
+            for f in frags {
+                let f = f.as_ref();
+                assert!(l.contains(f), "episode {ep}: {f:?} not in\n{l}");
+            }
+        }
+    }
+    assert!(
+        !String::from_utf8_lossy(&o.stderr).contains("panicked"),
+        "{}",
+        text(&o)
+    );
+}
+
+#[test]
+fn agibot_damaged_files_fail_only_their_units() {
+    let t = tempfile::tempdir().unwrap();
+    let cfg = write_config(
+        t.path(),
+        r#"
+[[sources]]
+name = "bad"
+type = "agibot"
+path = "FIXTURES/agibot-bad"
+embodiment = "agibot_g1"
+
+[units]
+frames_per_unit = 1
+"#,
+    );
+    // The file of each episode, then the fragments its error must contain.
+    let f = |ep: i64, more: &[&str]| -> Vec<String> {
+        std::iter::once(format!("proprio_stats/400/{ep}/proprio_stats.h5"))
+            .chain(more.iter().map(|m| m.to_string()))
+            .collect()
+    };
+    let expect: BTreeMap<i64, Vec<String>> = [
+        (2001, f(2001, &["not a readable HDF5 file", "truncated"])),
+        (
+            2002,
+            f(
+                2002,
+                &[
+                    "state/joint/position is missing or empty",
+                    "agibot.state[0]",
+                ],
+            ),
+        ),
+        (
+            2003,
+            f(
+                2003,
+                &[
+                    "action/joint/position has shape (90,13) (13 values per frame)",
+                    "maps 14",
+                ],
+            ),
+        ),
+        (
+            2004,
+            f(
+                2004,
+                &["frame 7", "state/joint/position row 7 value 3 is NaN"],
+            ),
+        ),
+        (
+            2005,
+            f(
+                2005,
+                &[
+                    "action/effector/index[",
+                    "= 95 is outside the episode's 90 frames",
+                ],
+            ),
+        ),
+        (
+            2006,
+            f(
+                2006,
+                &[
+                    "state/joint/position: shape (1099511627776,14)",
+                    "but the file has only",
+                ],
+            ),
+        ),
+        (2007, f(2007, &["cannot read the file"])),
+        (
+            2008,
+            vec![
+                "task_400.json".to_string(),
+                "label_info.action_config[1].end_frame".to_string(),
+            ],
+        ),
+        (2009, f(2009, &["state/end/position is missing or empty"])),
+    ]
+    .into_iter()
+    .collect();
+    assert_partial(&cfg, &t.path().join("o"), 1, &expect);
+}
+
+#[test]
+fn aloha_damaged_files_fail_only_their_units() {
+    let t = tempfile::tempdir().unwrap();
+    let cfg = write_config(
+        t.path(),
+        r#"
+[[sources]]
+name = "bad"
+type = "aloha"
+path = "FIXTURES/aloha-bad"
+embodiment = "aloha"
+instruction = "pick"
+aloha.cameras = ["cam_high", "cam_low", "cam_left_wrist", "cam_right_wrist"]
+slots.action = ["left_arm.0-5", "left_gripper.0", "right_arm.0-5", "right_gripper.0"]
+
+[units]
+frames_per_unit = 1
+"#,
+    );
+    let expect: BTreeMap<i64, Vec<&str>> = [
+        (
+            1,
+            vec!["episode_1.hdf5", "not a readable HDF5 file", "truncated"],
+        ),
+        (2, vec!["episode_2.hdf5", "/action is missing or empty"]),
+        (
+            3,
+            vec![
+                "episode_3.hdf5",
+                "/observations/qpos (60,13) give 13 values per frame",
+                "slots.state maps 14",
+            ],
+        ),
+        (
+            4,
+            vec!["episode_4.hdf5", "frame 9", "/action value 2 is NaN"],
+        ),
+        (
+            5,
+            vec![
+                "episode_5.hdf5",
+                "/observations/images/cam_low has 40 images for 60 frames",
+            ],
+        ),
+        (
+            6,
+            vec![
+                "episode_6.hdf5",
+                "/action: shape (1099511627776,14)",
+                "but the file has only",
+            ],
+        ),
+        (
+            7,
+            vec![
+                "episode_7.hdf5",
+                "/compress_len[1, 4] = 10000000",
+                "not a byte count",
+            ],
+        ),
+        (8, vec!["episode_8.hdf5", "not a readable HDF5 file"]),
+    ]
+    .into_iter()
+    .collect();
+    assert_partial(&cfg, &t.path().join("o"), 1, &expect);
+}
+
+#[test]
+fn hdf5_config_errors_name_the_field() {
+    let t = tempfile::tempdir().unwrap();
+    let check = |text_cfg: &str, want: &[&str]| {
+        let cfg = write_config(t.path(), text_cfg);
+        let o = ingest(&cfg, &t.path().join("o"), &[]);
+        assert_eq!(o.status.code(), Some(1), "{}", text(&o));
+        let e = String::from_utf8_lossy(&o.stderr);
+        for w in want {
+            assert!(e.contains(w), "{w:?} not in {e}");
+        }
+    };
+    check(
+        r#"
+[[sources]]
+name = "a"
+type = "aloha"
+path = "FIXTURES/aloha"
+embodiment = "aloha"
+slots.action = ["left_arm.0-5", "left_gripper.0", "right_arm.0-5", "right_gripper.0"]
+"#,
+        &["sources[0].instruction", "no task text"],
+    );
+    check(
+        r#"
+[[sources]]
+name = "a"
+type = "agibot"
+path = "FIXTURES/agibot"
+embodiment = "g1"
+slots.action = ["left_arm.0-6"]
+"#,
+        &["sources[0].slots", "key tables"],
+    );
+    check(
+        r#"
+[[sources]]
+name = "a"
+type = "agibot"
+path = "FIXTURES/agibot"
+embodiment = "g1"
+agibot.tasks = [12345]
+"#,
+        &["sources.a.agibot.tasks", "task 12345"],
+    );
+}

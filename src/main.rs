@@ -10,9 +10,14 @@ use anyhow::{bail, Context, Result};
 use clap::{Args, Parser, Subcommand};
 
 mod inspect;
+mod tokenize_cmd;
 
 #[derive(Parser)]
-#[command(name = "pipeline", version, about = "Robot data pipeline: ingest, tokenize, mix")]
+#[command(
+    name = "pipeline",
+    version,
+    about = "Robot data pipeline: ingest, tokenize, mix"
+)]
 struct Cli {
     #[command(subcommand)]
     cmd: Cmd,
@@ -34,6 +39,10 @@ enum Cmd {
         #[command(subcommand)]
         cmd: ShardsCmd,
     },
+    /// Train the FACT action tokenizer on an action-chunk dataset (resumable).
+    TrainTokenizer(tokenize_cmd::TrainTokenizerArgs),
+    /// Encode an action-chunk dataset into action-code shards with a FACT checkpoint.
+    Tokenize(tokenize_cmd::TokenizeArgs),
 }
 
 #[derive(Args, Clone)]
@@ -92,7 +101,10 @@ enum ShardsCmd {
 
 fn run_options(a: &RunArgs) -> Result<(jobs::LocalExecutor, jobs::RunOptions)> {
     let delay = match std::env::var("PIPELINE_UNIT_DELAY_MS") {
-        Ok(v) => Duration::from_millis(v.parse().context("PIPELINE_UNIT_DELAY_MS must be an integer")?),
+        Ok(v) => Duration::from_millis(
+            v.parse()
+                .context("PIPELINE_UNIT_DELAY_MS must be an integer")?,
+        ),
         Err(_) => Duration::ZERO,
     };
     Ok((
@@ -118,7 +130,10 @@ fn load_plan(a: &IngestArgs) -> Result<ingest::IngestPlan> {
     cfg.validate()?;
     let out = match (&a.out, &cfg.out) {
         (Some(o), _) | (None, Some(o)) => o.clone(),
-        (None, None) => bail!("no output directory: pass --out or set `out` in {}", a.config.display()),
+        (None, None) => bail!(
+            "no output directory: pass --out or set `out` in {}",
+            a.config.display()
+        ),
     };
     Ok(ingest::IngestPlan::open(cfg, &out)?)
 }
@@ -181,12 +196,22 @@ fn cmd_ingest(a: &IngestArgs) -> Result<ExitCode> {
             bytes as f64 / (1 << 20) as f64,
             frames as f64 / secs.max(1e-9)
         );
-        println!("  manifest: {}", plan.out.join(shards::MANIFEST_FILE).display());
-        println!("  stats:    {}", plan.out.join(ingest::STATS_FILE).display());
+        println!(
+            "  manifest: {}",
+            plan.out.join(shards::MANIFEST_FILE).display()
+        );
+        println!(
+            "  stats:    {}",
+            plan.out.join(ingest::STATS_FILE).display()
+        );
         println!("  inspect:  pipeline shards inspect {}", plan.out.display());
         println!("  verify:   pipeline shards verify {}", plan.out.display());
         if !c.failed.is_empty() {
-            println!("  {} units failed: their episodes are missing; see pipeline jobs status {}", c.failed.len(), plan.out.display());
+            println!(
+                "  {} units failed: their episodes are missing; see pipeline jobs status {}",
+                c.failed.len(),
+                plan.out.display()
+            );
         }
     }
     Ok(code)
@@ -206,7 +231,10 @@ fn cmd_stats(a: &IngestArgs) -> Result<ExitCode> {
                     continue;
                 }
                 println!("{emb} {field}:");
-                println!("  {:<18} {:>8} {:>10} {:>10} {:>10} {:>10} {:>10} {:>10}", "slot", "count", "mean", "std", "min", "q01", "q99", "max");
+                println!(
+                    "  {:<18} {:>8} {:>10} {:>10} {:>10} {:>10} {:>10} {:>10}",
+                    "slot", "count", "mean", "std", "min", "q01", "q99", "max"
+                );
                 for s in list {
                     let d = &s.stats;
                     println!(
@@ -238,7 +266,13 @@ fn job_dirs(dir: &Path) -> Result<Vec<PathBuf>> {
     }
     out.sort();
     if out.is_empty() {
-        bail!("{}: no job folders found (expected {} or {}/*/{})", dir.display(), jobs::JOB_FILE, root.display(), jobs::JOB_FILE);
+        bail!(
+            "{}: no job folders found (expected {} or {}/*/{})",
+            dir.display(),
+            jobs::JOB_FILE,
+            root.display(),
+            jobs::JOB_FILE
+        );
     }
     Ok(out)
 }
@@ -281,7 +315,11 @@ fn cmd_verify(dir: &Path) -> Result<ExitCode> {
         r.bytes_checked as f64 / (1 << 20) as f64,
         ds.len()
     );
-    Ok(if r.ok() { ExitCode::SUCCESS } else { ExitCode::from(1) })
+    Ok(if r.ok() {
+        ExitCode::SUCCESS
+    } else {
+        ExitCode::from(1)
+    })
 }
 
 fn main() -> ExitCode {
@@ -296,9 +334,17 @@ fn main() -> ExitCode {
     let res = match &cli.cmd {
         Cmd::Ingest(a) => cmd_ingest(a),
         Cmd::Stats(a) => cmd_stats(a),
-        Cmd::Jobs { cmd: JobsCmd::Status { dir } } => cmd_jobs_status(dir),
-        Cmd::Shards { cmd: ShardsCmd::Verify { dir } } => cmd_verify(dir),
-        Cmd::Shards { cmd: ShardsCmd::Inspect { dir, rows } } => inspect::inspect(dir, *rows),
+        Cmd::Jobs {
+            cmd: JobsCmd::Status { dir },
+        } => cmd_jobs_status(dir),
+        Cmd::Shards {
+            cmd: ShardsCmd::Verify { dir },
+        } => cmd_verify(dir),
+        Cmd::Shards {
+            cmd: ShardsCmd::Inspect { dir, rows },
+        } => inspect::inspect(dir, *rows),
+        Cmd::TrainTokenizer(a) => tokenize_cmd::cmd_train_tokenizer(a),
+        Cmd::Tokenize(a) => tokenize_cmd::cmd_tokenize(a),
     };
     match res {
         Ok(code) => code,

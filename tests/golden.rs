@@ -4,7 +4,10 @@
 
 mod common;
 
-use arrow_array::{Array, BooleanArray, FixedSizeListArray, Float32Array, Int64Array, RecordBatch, StringArray, StructArray, ListArray, Float64Array};
+use arrow_array::{
+    Array, BooleanArray, FixedSizeListArray, Float32Array, Float64Array, Int64Array, ListArray,
+    RecordBatch, StringArray, StructArray,
+};
 use common::*;
 use shards::{OpenOptions, RecordKind, ShardDataset};
 
@@ -13,19 +16,30 @@ fn golden() -> std::path::PathBuf {
 }
 
 fn col<'a, T: 'static>(b: &'a RecordBatch, name: &str) -> &'a T {
-    b.column_by_name(name).unwrap().as_any().downcast_ref::<T>().unwrap()
+    b.column_by_name(name)
+        .unwrap()
+        .as_any()
+        .downcast_ref::<T>()
+        .unwrap()
 }
 
 fn f32_row(b: &RecordBatch, name: &str, r: usize) -> Vec<f32> {
     let l = col::<FixedSizeListArray>(b, name).value(r);
-    l.as_any().downcast_ref::<Float32Array>().unwrap().values().to_vec()
+    l.as_any()
+        .downcast_ref::<Float32Array>()
+        .unwrap()
+        .values()
+        .to_vec()
 }
 
 #[test]
 fn golden_v1_still_reads_with_the_same_content() {
     let ds = ShardDataset::open_with(
         &golden(),
-        OpenOptions { verify: true, expect_kind: Some(RecordKind::ActionChunks) },
+        OpenOptions {
+            verify: true,
+            expect_kind: Some(RecordKind::ActionChunks),
+        },
     )
     .unwrap();
     assert_eq!(
@@ -34,11 +48,15 @@ fn golden_v1_still_reads_with_the_same_content() {
         "the chunk schema changed: bump the format version and add a new golden folder"
     );
     let expected: serde_json::Value = serde_json::from_str(
-        &std::fs::read_to_string(repo().join("tests/data/golden/action_chunks_v1.expected.json")).unwrap(),
+        &std::fs::read_to_string(repo().join("tests/data/golden/action_chunks_v1.expected.json"))
+            .unwrap(),
     )
     .unwrap();
     assert_eq!(ds.len(), expected["total_rows"].as_u64().unwrap());
-    assert_eq!(ds.manifest().shards.len() as u64, expected["shards"].as_u64().unwrap());
+    assert_eq!(
+        ds.manifest().shards.len() as u64,
+        expected["shards"].as_u64().unwrap()
+    );
     let mut keys = Vec::new();
     for b in ds.iter() {
         let b = b.unwrap();
@@ -51,25 +69,69 @@ fn golden_v1_still_reads_with_the_same_content() {
     assert_eq!(serde_json::Value::Array(keys), expected["keys"]);
     for (idx, want) in expected["rows"].as_object().unwrap() {
         let b = ds.row(idx.parse().unwrap()).unwrap();
-        assert_eq!(col::<Int64Array>(&b, "start_frame").value(0), want["start_frame"].as_i64().unwrap());
+        assert_eq!(
+            col::<Int64Array>(&b, "start_frame").value(0),
+            want["start_frame"].as_i64().unwrap()
+        );
         let as_f32 = |v: &serde_json::Value| -> Vec<f32> {
-            v.as_array().unwrap().iter().map(|x| x.as_f64().unwrap() as f32).collect()
+            v.as_array()
+                .unwrap()
+                .iter()
+                .map(|x| x.as_f64().unwrap() as f32)
+                .collect()
         };
-        assert_eq!(f32_row(&b, "actions", 0), as_f32(&want["actions"]), "row {idx} actions");
-        assert_eq!(f32_row(&b, "state", 0), as_f32(&want["state"]), "row {idx} state");
+        assert_eq!(
+            f32_row(&b, "actions", 0),
+            as_f32(&want["actions"]),
+            "row {idx} actions"
+        );
+        assert_eq!(
+            f32_row(&b, "state", 0),
+            as_f32(&want["state"]),
+            "row {idx} state"
+        );
         let valid = col::<FixedSizeListArray>(&b, "action_valid").value(0);
-        let valid: Vec<bool> = valid.as_any().downcast_ref::<BooleanArray>().unwrap().iter().map(|v| v.unwrap()).collect();
-        let want_valid: Vec<bool> = want["action_valid"].as_array().unwrap().iter().map(|v| v.as_bool().unwrap()).collect();
+        let valid: Vec<bool> = valid
+            .as_any()
+            .downcast_ref::<BooleanArray>()
+            .unwrap()
+            .iter()
+            .map(|v| v.unwrap())
+            .collect();
+        let want_valid: Vec<bool> = want["action_valid"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|v| v.as_bool().unwrap())
+            .collect();
         assert_eq!(valid, want_valid);
-        assert_eq!(col::<StringArray>(&b, "instruction").value(0), want["instruction"].as_str().unwrap());
+        assert_eq!(
+            col::<StringArray>(&b, "instruction").value(0),
+            want["instruction"].as_str().unwrap()
+        );
         let video = col::<ListArray>(&b, "video").value(0);
         let video = video.as_any().downcast_ref::<StructArray>().unwrap();
         let wv = want["video"].as_array().unwrap();
         assert_eq!(video.len(), wv.len());
         for (i, w) in wv.iter().enumerate() {
-            let cam = video.column(0).as_any().downcast_ref::<StringArray>().unwrap().value(i);
-            let fi = video.column(2).as_any().downcast_ref::<Int64Array>().unwrap().value(i);
-            let ts = video.column(3).as_any().downcast_ref::<Float64Array>().unwrap().value(i);
+            let cam = video
+                .column(0)
+                .as_any()
+                .downcast_ref::<StringArray>()
+                .unwrap()
+                .value(i);
+            let fi = video
+                .column(2)
+                .as_any()
+                .downcast_ref::<Int64Array>()
+                .unwrap()
+                .value(i);
+            let ts = video
+                .column(3)
+                .as_any()
+                .downcast_ref::<Float64Array>()
+                .unwrap()
+                .value(i);
             assert_eq!(cam, w["camera"].as_str().unwrap());
             assert_eq!(fi, w["frame_index"].as_i64().unwrap());
             assert_eq!(ts, w["timestamp"].as_f64().unwrap());
@@ -87,7 +149,10 @@ fn todays_ingest_reproduces_the_golden_records() {
     let a = ShardDataset::open(&golden()).unwrap();
     let b = ShardDataset::open(&out).unwrap();
     assert_eq!(a.manifest().attrs, b.manifest().attrs);
-    assert_eq!(a.manifest().schema_fingerprint, b.manifest().schema_fingerprint);
+    assert_eq!(
+        a.manifest().schema_fingerprint,
+        b.manifest().schema_fingerprint
+    );
     let rows = |d: &ShardDataset| -> Vec<RecordBatch> { d.iter().map(|x| x.unwrap()).collect() };
     let (ra, rb) = (rows(&a), rows(&b));
     let cat = |v: &[RecordBatch]| arrow_select::concat::concat_batches(&v[0].schema(), v).unwrap();

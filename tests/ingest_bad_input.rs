@@ -21,7 +21,10 @@ fn episode_path(root: &Path, ep: usize) -> std::path::PathBuf {
 /// changes its columns (action values, timestamps, or the whole batch).
 fn rewrite(path: &Path, edit: impl Fn(RecordBatch) -> RecordBatch) {
     let file = std::fs::File::open(path).unwrap();
-    let reader = ParquetRecordBatchReaderBuilder::try_new(file).unwrap().build().unwrap();
+    let reader = ParquetRecordBatchReaderBuilder::try_new(file)
+        .unwrap()
+        .build()
+        .unwrap();
     let batches: Vec<RecordBatch> = reader.map(|b| b.unwrap()).collect();
     let schema = batches[0].schema();
     let batch = arrow_select::concat::concat_batches(&schema, &batches).unwrap();
@@ -119,7 +122,12 @@ fn bad_episodes_fail_alone_and_good_ones_land() {
     let cfg = g1_config(t.path(), &root, 100, 1);
     let out = t.path().join("out");
     let o = ingest(&cfg, &out, &[]);
-    assert_eq!(o.status.code(), Some(2), "partial failure exit code\n{}", text(&o));
+    assert_eq!(
+        o.status.code(),
+        Some(2),
+        "partial failure exit code\n{}",
+        text(&o)
+    );
     let s = String::from_utf8_lossy(&o.stdout).to_string();
     let expect = [
         ("episode_000001.parquet", "No such file"),
@@ -131,7 +139,8 @@ fn bad_episodes_fail_alone_and_good_ones_land() {
     ];
     for (what, why) in expect {
         assert!(
-            s.lines().any(|l| l.contains("FAILED") && l.contains(what) && l.contains(why)),
+            s.lines()
+                .any(|l| l.contains("FAILED") && l.contains(what) && l.contains(why)),
             "no failure line with {what:?} and {why:?} in\n{s}"
         );
     }
@@ -170,13 +179,20 @@ fn bad_episodes_fail_alone_and_good_ones_land() {
 fn broken_metadata_is_a_clear_fatal_error() {
     let t = tempfile::tempdir().unwrap();
     let root = damaged_copy(t.path(), 2);
-    std::fs::write(root.join("meta/info.json"), "{\"codebase_version\": \"v2.1\", \"fps\": ").unwrap();
+    std::fs::write(
+        root.join("meta/info.json"),
+        "{\"codebase_version\": \"v2.1\", \"fps\": ",
+    )
+    .unwrap();
     let cfg = g1_config(t.path(), &root, 100, 1000);
     let out = t.path().join("out");
     let o = ingest(&cfg, &out, &[]);
     assert_eq!(o.status.code(), Some(1));
     let e = String::from_utf8_lossy(&o.stderr);
-    assert!(e.contains("meta/info.json") && e.contains("malformed JSON"), "{e}");
+    assert!(
+        e.contains("meta/info.json") && e.contains("malformed JSON"),
+        "{e}"
+    );
     assert!(!out.join("manifest.json").exists());
 
     std::fs::remove_file(root.join("meta/info.json")).unwrap();
@@ -193,8 +209,17 @@ fn config_errors_name_the_field() {
         .unwrap()
         .replace("\"right_hand.0-5\"", "\"right_hand.0-4\"");
     std::fs::write(&cfg, text_cfg).unwrap();
-    let o = run(&["ingest", "--config", cfg.to_str().unwrap(), "--out", "/nonexistent/x"]);
+    let o = run(&[
+        "ingest",
+        "--config",
+        cfg.to_str().unwrap(),
+        "--out",
+        "/nonexistent/x",
+    ]);
     assert_eq!(o.status.code(), Some(1));
     let e = String::from_utf8_lossy(&o.stderr);
-    assert!(e.contains("slots.action") && e.contains("maps 25 dimensions") && e.contains("26"), "{e}");
+    assert!(
+        e.contains("slots.action") && e.contains("maps 25 dimensions") && e.contains("26"),
+        "{e}"
+    );
 }

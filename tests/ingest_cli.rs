@@ -24,7 +24,11 @@ fn same_bytes_for_one_and_two_workers_and_resume_skips_everything() {
     // stride 1: one chunk per frame.
     assert_eq!(Some(m.total_rows), m.attrs["frames"].as_u64());
     assert!(m.shards.len() >= 4, "{} shards", m.shards.len());
-    assert!(m.provenance.inputs.iter().any(|i| i.path == "g1/meta/info.json"));
+    assert!(m
+        .provenance
+        .inputs
+        .iter()
+        .any(|i| i.path == "g1/meta/info.json"));
     assert!(m
         .provenance
         .inputs
@@ -43,7 +47,10 @@ fn same_bytes_for_one_and_two_workers_and_resume_skips_everything() {
     assert!(v.status.success(), "{}", text(&v));
     let st = run(&["jobs", "status", a.to_str().unwrap()]);
     let s = String::from_utf8_lossy(&st.stdout);
-    assert!(st.status.success() && s.contains("ingest.chunks") && s.contains("0 failed"), "{s}");
+    assert!(
+        st.status.success() && s.contains("ingest.chunks") && s.contains("0 failed"),
+        "{s}"
+    );
 }
 
 #[test]
@@ -101,7 +108,10 @@ fn sigkill_then_resume_gives_identical_bytes() {
     let s = String::from_utf8_lossy(&o.stdout);
     assert!(s.contains("already done"), "{s}");
     assert_same_dataset(&reference, &out);
-    let tmp: Vec<_> = walk(&out).into_iter().filter(|p| p.ends_with(".tmp")).collect();
+    let tmp: Vec<_> = walk(&out)
+        .into_iter()
+        .filter(|p| p.ends_with(".tmp"))
+        .collect();
     assert!(tmp.is_empty(), "leftover temporaries: {tmp:?}");
 }
 
@@ -127,7 +137,10 @@ fn changed_config_is_refused_until_forced() {
     let o = ingest(&cfg, &out, &["--horizon", "16"]);
     assert_eq!(o.status.code(), Some(1), "{}", text(&o));
     let err = String::from_utf8_lossy(&o.stderr);
-    assert!(err.contains("chunk.horizon: 30 -> 16") && err.contains("--force"), "{err}");
+    assert!(
+        err.contains("chunk.horizon: 30 -> 16") && err.contains("--force"),
+        "{err}"
+    );
     let o = ingest(&cfg, &out, &["--horizon", "16", "--force"]);
     assert!(o.status.success(), "{}", text(&o));
     let m = shards::Manifest::load(&out).unwrap();
@@ -160,7 +173,9 @@ fn lerobot_v3_so101_ingests() {
     let a = &stats.embodiments["so101_follower"].action;
     assert_eq!(a.len(), 6);
     assert_eq!(a[5].slot, "right_gripper.0");
-    assert!(a.iter().all(|s| s.stats.count == 1492 && s.stats.q01 < s.stats.q99));
+    assert!(a
+        .iter()
+        .all(|s| s.stats.count == 1492 && s.stats.q01 < s.stats.q99));
 }
 
 #[test]
@@ -178,5 +193,8 @@ fn shards_verify_catches_a_flipped_byte() {
     let v = run(&["shards", "verify", out.to_str().unwrap()]);
     assert_eq!(v.status.code(), Some(1), "{}", text(&v));
     let s = String::from_utf8_lossy(&v.stdout);
-    assert!(s.contains("checksum mismatch") && s.contains(&m.shards[0].file), "{s}");
+    assert!(
+        s.contains("checksum mismatch") && s.contains(&m.shards[0].file),
+        "{s}"
+    );
 }

@@ -27,7 +27,11 @@ fn check(out: &std::path::Path, raw: &std::path::Path, source: &str) {
         .output()
         .unwrap();
     assert!(o.status.success(), "{}", text(&o));
-    assert!(String::from_utf8_lossy(&o.stdout).starts_with("ok:"), "{}", text(&o));
+    assert!(
+        String::from_utf8_lossy(&o.stdout).starts_with("ok:"),
+        "{}",
+        text(&o)
+    );
 }
 
 #[test]

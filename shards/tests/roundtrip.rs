@@ -49,7 +49,7 @@ fn write_dataset(dir: &std::path::Path, rows: usize, limits: ShardLimits) -> Man
     let mut w = ShardWriter::new(dir, "part", schema(), limits).unwrap();
     let mut start = 0;
     // Uneven batch sizes exercise splitting across row groups and shards.
-    for n in [7usize, 50, 1, 33, 109] {
+    for &n in [7usize, 50, 1, 33, 109].iter().cycle() {
         let n = n.min(rows - start);
         if n == 0 {
             break;
@@ -133,7 +133,7 @@ fn byte_limit_closes_shards() {
         row_group_rows: 32,
         zstd_level: 1,
     };
-    let m = write_dataset(dir.path(), 200, limits);
+    let m = write_dataset(dir.path(), 3000, limits);
     assert!(
         m.shards.len() > 1,
         "expected several shards, got {}",

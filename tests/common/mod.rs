@@ -94,7 +94,12 @@ pub fn assert_same_dataset(a: &Path, b: &Path) {
     let names_b: Vec<&String> = fb.iter().map(|f| &f.0).collect();
     assert_eq!(names_a, names_b, "different file sets");
     for ((n, x), (_, y)) in fa.iter().zip(&fb) {
-        assert!(x == y, "{n} differs between {} and {}", a.display(), b.display());
+        assert!(
+            x == y,
+            "{n} differs between {} and {}",
+            a.display(),
+            b.display()
+        );
     }
 }
 

@@ -1,0 +1,643 @@
+//! `pipeline tokenize`: an `action_chunks` dataset encoded by a trained FACT
+//! checkpoint into an `action_codes` dataset, as a resumable job
+//! (`tokenize.codes`).
+//!
+//! Units are consecutive row ranges of the chunk dataset (`rows_per_unit`
+//! rows each). A unit reads its rows in order, encodes them in batches of
+//! `batch` chunks aligned to the unit's first row, and writes its shards
+//! `u{unit:06}-{part:04}.parquet`; the commit lists every unit's shards in
+//! unit order, so code row `i` is chunk row `i` (unless a unit failed: then
+//! its rows are missing and `attrs.failed_units` names it; `chunk_row` always
+//! says which chunk a code row came from).
+//!
+//! # Record kind `action_codes`
+//!
+//! One row per chunk. L = `attrs.code_len`.
+//!
+//! | column | Arrow type | meaning |
+//! |---|---|---|
+//! | `chunk_row` | `uint64` | global row of the chunk in the chunk dataset (`attrs.chunks`) |
+//! | `dataset` | `utf8` | source name (copied from the chunk) |
+//! | `episode_index` | `int64` | episode index in the source (copied) |
+//! | `start_frame` | `int64` | frame of the chunk's first action (copied) |
+//! | `embodiment` | `utf8` | embodiment id: the `stats.json` key that un-normalizes the decoded chunk (copied) |
+//! | `codes` | `fixed_size_list<uint16>[L]` | FACT token ids in token order; each id < 2^`code_bits`; bit k (value `1 << k`) set iff latent channel k is positive |
+//! | `instruction` | `utf8` | task text active at `start_frame` (copied) |
+//! | `subtask` | `utf8`, nullable | sub-task text (copied) |
+//! | `skill` | `utf8`, nullable | skill label (copied) |
+//! | `video` | `list<struct<camera: utf8, path: utf8, frame_index: int64, timestamp: float64>>` | camera frame references, exactly as in the chunk record |
+//!
+//! Canonical schema text (L = 8):
+//! `chunk_row:u64;dataset:utf8;episode_index:i64;start_frame:i64;embodiment:utf8;codes:fixed_list[8]<item:u16>;instruction:utf8;subtask:utf8?;skill:utf8?;video:list<item:struct<camera:utf8,path:utf8,frame_index:i64,timestamp:f64>?>`
+//!
+//! `attrs`: `tokenizer` (`Fact::id()`: `fact-L{L}-D{bits}-{xxh3 of weights +
+//! config}`), `tokenizer_config` (the checkpoint's model config, as in its
+//! `config.json`), `code_len` (L), `code_bits`, `vocab` (2^code_bits),
+//! `horizon` (H), `slots` (S), `slot_table`, `chunks` (`{path,
+//! manifest_xxh3, rows}` of the chunk dataset), `stats` (`{file, xxh3}`: the
+//! chunk dataset's `stats.json`, copied beside the shards so the codes decode
+//! to raw units without the chunk dataset), `tokenizer_stats` (`{xxh3,
+//! same_as_chunks}` of the `stats.json` the tokenizer was trained with, null
+//! when the checkpoint directory has none; a mismatch is also logged as a
+//! warning), `failed_units`.
+//! `provenance.inputs`: `chunks/manifest.json`, `chunks/stats.json`,
+//! `model/config.json`, `model/model.safetensors` and, when present,
+//! `model/stats.json`, each with size and xxh3.
+//!
+//! # Determinism
+//!
+//! Code bytes do not depend on `--workers` or on interruptions: unit and
+//! batch boundaries are fixed by the config, and a chunk's codes are the signs
+//! of its latents, computed by kernels whose results do not depend on the
+//! thread count (the fused kernels sum in fixed chunk order; candle's gemm
+//! splits work across threads by output tiles, never along the reduction).
+//! `tokenize/tests/threads.rs` checks bit-identical latents for 1, 2 and 3
+//! matmul threads. The CLI additionally runs candle single-threaded inside
+//! each unit (`RAYON_NUM_THREADS=1`; units already run in parallel), so not
+//! even the tiling depends on the core count. The `batch` size is part of the
+//! job config: it changes the matmul shapes, which may change the last bit of
+//! a latent and so, rarely, a code. The guarantee is per CPU type: gemm picks
+//! its SIMD kernel and blocking from the CPU, so another CPU model may round
+//! differently.
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use arrow_array::{Array, ArrayRef, FixedSizeListArray, RecordBatch, UInt16Array, UInt64Array};
+use arrow_schema::{DataType, Field, Schema, SchemaRef};
+use jobs::{
+    ErrorRecord, Executor, Job, JobError, JobReport, OutputFile, RunOptions, UnitContext,
+    UnitFailure, UnitOutput, UnitRecord, UnitSpec,
+};
+use serde::{Deserialize, Serialize};
+use serde_json::{json, Value};
+use shards::{InputFile, Manifest, RecordKind, ShardLimits, ShardWriter, WrittenShard};
+
+use crate::data::{data_err, row_ranges, ChunkColumns, ChunkDataset};
+use crate::{ActionTokenizer, ChunkBatch, Fact, TokenizeError};
+
+/// Job folder of the tokenize job inside the codes dataset.
+pub const CODES_JOB_DIR: &str = "tokenize";
+
+/// The `action_codes` record schema for code length `l`.
+pub fn code_schema(l: usize) -> SchemaRef {
+    let chunk = ingest::chunk_schema(1);
+    let video = chunk
+        .field_with_name("video")
+        .expect("the chunk schema has a video column")
+        .clone();
+    Arc::new(Schema::new(vec![
+        Field::new("chunk_row", DataType::UInt64, false),
+        Field::new("dataset", DataType::Utf8, false),
+        Field::new("episode_index", DataType::Int64, false),
+        Field::new("start_frame", DataType::Int64, false),
+        Field::new("embodiment", DataType::Utf8, false),
+        Field::new(
+            "codes",
+            DataType::FixedSizeList(
+                Arc::new(Field::new("item", DataType::UInt16, false)),
+                l as i32,
+            ),
+            false,
+        ),
+        Field::new("instruction", DataType::Utf8, false),
+        Field::new("subtask", DataType::Utf8, true),
+        Field::new("skill", DataType::Utf8, true),
+        video,
+    ]))
+}
+
+/// Settings of the tokenize job that determine its output.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct CodesConfig {
+    /// Chunk rows per work unit.
+    pub rows_per_unit: u64,
+    /// Chunks per encoder call.
+    pub batch: usize,
+    pub shards: ShardLimits,
+}
+
+impl Default for CodesConfig {
+    fn default() -> Self {
+        CodesConfig {
+            rows_per_unit: 8192,
+            batch: 256,
+            shards: ShardLimits::default(),
+        }
+    }
+}
+
+impl CodesConfig {
+    pub fn validate(&self) -> Result<(), TokenizeError> {
+        let bad = |field: &str, reason: String| TokenizeError::ConfigField {
+            field: field.to_string(),
+            reason,
+        };
+        if self.rows_per_unit == 0 {
+            return Err(bad("rows_per_unit", "must be >= 1".into()));
+        }
+        if self.batch == 0 {
+            return Err(bad("batch", "must be >= 1".into()));
+        }
+        self.shards.validate().map_err(|r| bad("shards", r))
+    }
+}
+
+fn file_input(path: &Path, name: &str) -> Result<InputFile, TokenizeError> {
+    let (bytes, xxh3) = shards::fsio::file_xxh3(path)?;
+    Ok(InputFile {
+        path: name.to_string(),
+        bytes,
+        xxh3,
+    })
+}
+
+#[derive(Debug, Serialize, Deserialize)]
+struct UnitPayload {
+    start: u64,
+    end: u64,
+}
+
+#[derive(Debug, Serialize, Deserialize)]
+struct CodesUnitData {
+    shards: Vec<WrittenShard>,
+}
+
+/// The `tokenize.codes` job.
+pub struct CodesJob<'a> {
+    fact: &'a Fact,
+    chunks: &'a ChunkDataset,
+    out: PathBuf,
+    cfg: CodesConfig,
+    schema: SchemaRef,
+    inputs: Vec<InputFile>,
+    stats_bytes: Vec<u8>,
+    tokenizer_stats: Value,
+}
+
+impl<'a> CodesJob<'a> {
+    /// `model_dir` is the checkpoint `fact` was loaded from (hashed for provenance).
+    pub fn new(
+        fact: &'a Fact,
+        model_dir: &Path,
+        chunks: &'a ChunkDataset,
+        out: &Path,
+        cfg: CodesConfig,
+    ) -> Result<Self, TokenizeError> {
+        cfg.validate()?;
+        let fc = fact.config();
+        if fc.horizon != chunks.horizon() || fc.slots != chunks.slots() {
+            return Err(data_err(
+                chunks.dir(),
+                format!(
+                    "chunks are H={} S={} but the tokenizer was trained for H={} S={}",
+                    chunks.horizon(),
+                    chunks.slots(),
+                    fc.horizon,
+                    fc.slots
+                ),
+            ));
+        }
+        if fc.code_bits > 16 {
+            return Err(TokenizeError::ConfigField {
+                field: "model.code_bits".into(),
+                reason: format!(
+                    "{} bits do not fit the u16 codes column of action_codes",
+                    fc.code_bits
+                ),
+            });
+        }
+        let stats_path = chunks.dir().join(ingest::STATS_FILE);
+        let stats_bytes = std::fs::read(&stats_path).map_err(|e| TokenizeError::Io {
+            path: stats_path.clone(),
+            source: e,
+        })?;
+        let mut inputs = vec![
+            file_input(
+                &chunks.dir().join(shards::MANIFEST_FILE),
+                "chunks/manifest.json",
+            )?,
+            file_input(&stats_path, "chunks/stats.json")?,
+            file_input(&model_dir.join("config.json"), "model/config.json")?,
+            file_input(
+                &model_dir.join("model.safetensors"),
+                "model/model.safetensors",
+            )?,
+        ];
+        // The statistics the tokenizer was trained with (train-tokenizer
+        // copies them beside the model). Codes of chunks normalized with other
+        // statistics are still written, but they encode shifted inputs.
+        let model_stats = model_dir.join(ingest::STATS_FILE);
+        let tokenizer_stats = if model_stats.exists() {
+            let f = file_input(&model_stats, "model/stats.json")?;
+            let same = f.xxh3 == shards::xxh3_hex(&stats_bytes);
+            if !same {
+                tracing::warn!(
+                    "{} was normalized with other statistics than the tokenizer was trained with ({}); \
+                     codes are only comparable across datasets ingested with `stats_from = {}`",
+                    chunks.dir().display(),
+                    model_stats.display(),
+                    model_stats.display()
+                );
+            }
+            let v = json!({"xxh3": f.xxh3.clone(), "same_as_chunks": same});
+            inputs.push(f);
+            v
+        } else {
+            Value::Null
+        };
+        inputs.sort_by(|a, b| a.path.cmp(&b.path));
+        Ok(CodesJob {
+            fact,
+            chunks,
+            out: out.to_path_buf(),
+            schema: code_schema(fc.code_len),
+            cfg,
+            inputs,
+            stats_bytes,
+            tokenizer_stats,
+        })
+    }
+
+    fn encode_block(
+        &self,
+        block: &RecordBatch,
+        first_row: u64,
+    ) -> Result<RecordBatch, TokenizeError> {
+        let (h, s) = (self.chunks.horizon(), self.chunks.slots());
+        let l = self.fact.config().code_len;
+        let n = block.num_rows();
+        let cols = ChunkColumns::new(block, h, s, self.chunks.dir())?;
+        let mask: Vec<bool> = (0..n * s).map(|i| cols.mask.value(i)).collect();
+        let valid: Vec<bool> = (0..n * h).map(|i| cols.valid.value(i)).collect();
+        let codes = self.fact.encode(&ChunkBatch {
+            actions: cols.actions,
+            slot_mask: &mask,
+            valid: &valid,
+            n,
+            horizon: h,
+            slots: s,
+        })?;
+        let ids: Vec<u16> = codes.iter().flatten().map(|&c| c as u16).collect();
+        let codes_arr = FixedSizeListArray::try_new(
+            Arc::new(Field::new("item", DataType::UInt16, false)),
+            l as i32,
+            Arc::new(UInt16Array::from(ids)),
+            None,
+        )
+        .map_err(|e| TokenizeError::InvalidInput(format!("codes column: {e}")))?;
+        let copy = |name: &str| -> Result<ArrayRef, TokenizeError> {
+            block
+                .column_by_name(name)
+                .cloned()
+                .ok_or_else(|| data_err(self.chunks.dir(), format!("column `{name}` is missing")))
+        };
+        let columns: Vec<ArrayRef> = vec![
+            Arc::new(UInt64Array::from_iter_values(
+                first_row..first_row + n as u64,
+            )),
+            copy("dataset")?,
+            copy("episode_index")?,
+            copy("start_frame")?,
+            copy("embodiment")?,
+            Arc::new(codes_arr),
+            copy("instruction")?,
+            copy("subtask")?,
+            copy("skill")?,
+            copy("video")?,
+        ];
+        RecordBatch::try_new(self.schema.clone(), columns)
+            .map_err(|e| TokenizeError::InvalidInput(format!("code record batch: {e}")))
+    }
+
+    fn run_range(
+        &self,
+        unit: u32,
+        start: u64,
+        end: u64,
+        ctx: &UnitContext,
+    ) -> Result<(Vec<WrittenShard>, u64), TokenizeError> {
+        let prefix = format!("u{unit:06}");
+        remove_shards(&self.out, &prefix).map_err(|e| TokenizeError::Io {
+            path: self.out.clone(),
+            source: e,
+        })?;
+        let mut writer = ShardWriter::new(
+            &self.out,
+            &prefix,
+            self.schema.clone(),
+            self.cfg.shards.clone(),
+        )?;
+        let chunk_schema = self.chunks.shards().schema().clone();
+        let mut pending: Vec<RecordBatch> = Vec::new();
+        let mut pending_rows = 0usize;
+        let mut next_row = start;
+        let mut flush = |pending: &mut Vec<RecordBatch>,
+                         pending_rows: &mut usize,
+                         writer: &mut ShardWriter|
+         -> Result<(), TokenizeError> {
+            if *pending_rows == 0 {
+                return Ok(());
+            }
+            let block = if pending.len() == 1 {
+                pending.pop().expect("one batch")
+            } else {
+                arrow_select::concat::concat_batches(&chunk_schema, pending.iter()).map_err(
+                    |e| TokenizeError::InvalidInput(format!("concatenating chunks: {e}")),
+                )?
+            };
+            pending.clear();
+            let out = self.encode_block(&block, next_row)?;
+            next_row += block.num_rows() as u64;
+            ctx.add_items(block.num_rows() as u64);
+            *pending_rows = 0;
+            writer.write(&out)?;
+            Ok(())
+        };
+        for rb in self.chunks.shards().range(start, end) {
+            let rb = rb?;
+            let mut off = 0;
+            while off < rb.num_rows() {
+                let take = (self.cfg.batch - pending_rows).min(rb.num_rows() - off);
+                pending.push(rb.slice(off, take));
+                pending_rows += take;
+                off += take;
+                if pending_rows == self.cfg.batch {
+                    flush(&mut pending, &mut pending_rows, &mut writer)?;
+                }
+            }
+        }
+        flush(&mut pending, &mut pending_rows, &mut writer)?;
+        let rows = next_row - start;
+        if rows != end - start {
+            return Err(TokenizeError::InvalidInput(format!(
+                "read {rows} rows of range {start}..{end}"
+            )));
+        }
+        Ok((writer.finish()?, rows))
+    }
+}
+
+/// Removes shard files (and temporaries) of `dir` whose names start with `prefix`.
+fn remove_shards(dir: &Path, prefix: &str) -> std::io::Result<()> {
+    let entries = match std::fs::read_dir(dir) {
+        Ok(e) => e,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(()),
+        Err(e) => return Err(e),
+    };
+    for e in entries {
+        let p = e?.path();
+        let name = p.file_name().and_then(|n| n.to_str()).unwrap_or("");
+        let is_shard = name.ends_with(".parquet") || name.ends_with(".parquet.tmp");
+        if is_shard && name.starts_with(prefix) {
+            std::fs::remove_file(&p)?;
+        }
+    }
+    Ok(())
+}
+
+fn remove_if_exists(p: &Path) -> Result<(), JobError> {
+    match std::fs::remove_file(p) {
+        Err(e) if e.kind() != std::io::ErrorKind::NotFound => Err(JobError::io(p, e)),
+        _ => Ok(()),
+    }
+}
+
+impl Job for CodesJob<'_> {
+    fn kind(&self) -> &str {
+        "tokenize.codes"
+    }
+    fn config(&self) -> Value {
+        json!({
+            "tokenizer": self.fact.id(),
+            "model": self.fact.config(),
+            "chunks_manifest_xxh3": self.chunks.manifest_xxh3(),
+            "rows_per_unit": self.cfg.rows_per_unit,
+            "batch": self.cfg.batch,
+            "shards": self.cfg.shards,
+            "schema": shards::schema_fingerprint(&self.schema),
+        })
+    }
+    fn output_root(&self) -> PathBuf {
+        self.out.clone()
+    }
+    fn plan(&self) -> Result<Vec<UnitSpec>, JobError> {
+        Ok(row_ranges(self.chunks.len(), self.cfg.rows_per_unit)
+            .into_iter()
+            .enumerate()
+            .map(|(i, r)| UnitSpec {
+                id: i as u32,
+                label: format!("chunk rows {}-{}", r.start, r.end - 1),
+                weight: r.end - r.start,
+                payload: serde_json::to_value(UnitPayload {
+                    start: r.start,
+                    end: r.end,
+                })
+                .expect("payload serializes"),
+            })
+            .collect())
+    }
+    fn run_unit(&self, unit: &UnitSpec, ctx: &UnitContext) -> Result<UnitOutput, UnitFailure> {
+        let p: UnitPayload = serde_json::from_value(unit.payload.clone())
+            .map_err(|e| UnitFailure::new(format!("bad unit payload: {e}")))?;
+        let (written, rows) =
+            self.run_range(unit.id, p.start, p.end, ctx)
+                .map_err(|e| UnitFailure {
+                    file: None,
+                    record: Some(unit.label.clone()),
+                    reason: e.to_string(),
+                })?;
+        Ok(UnitOutput {
+            files: written
+                .iter()
+                .map(|w| OutputFile {
+                    path: w.file.clone(),
+                    bytes: w.bytes,
+                    xxh3: w.xxh3.clone(),
+                })
+                .collect(),
+            rows,
+            items: rows,
+            data: serde_json::to_value(CodesUnitData { shards: written })
+                .expect("unit data serializes"),
+        })
+    }
+    fn commit(&self, done: &[UnitRecord], failed: &[ErrorRecord]) -> Result<(), JobError> {
+        let mut m = Manifest::new(
+            RecordKind::ActionCodes,
+            shards::schema_fingerprint(&self.schema),
+        );
+        for d in done {
+            let data: CodesUnitData = serde_json::from_value(d.output.data.clone())
+                .map_err(|e| JobError::Commit(format!("unit {}: {e}", d.unit)))?;
+            for s in data.shards {
+                m.push_shard(s.file, s.rows, s.bytes, s.xxh3);
+            }
+        }
+        let fc = self.fact.config();
+        let mut attr = |k: &str, v: Value| {
+            m.attrs.insert(k.to_string(), v);
+        };
+        attr("tokenizer", json!(self.fact.id()));
+        attr("tokenizer_config", json!(fc));
+        attr("code_len", json!(fc.code_len));
+        attr("code_bits", json!(fc.code_bits));
+        attr("vocab", json!(fc.vocab_size()));
+        attr("horizon", json!(fc.horizon));
+        attr("slots", json!(fc.slots));
+        attr("slot_table", json!(ingest::slots::SLOT_TABLE_VERSION));
+        attr(
+            "chunks",
+            json!({
+                "path": self.chunks.dir().display().to_string(),
+                "manifest_xxh3": self.chunks.manifest_xxh3(),
+                "rows": self.chunks.len(),
+            }),
+        );
+        attr(
+            "stats",
+            json!({"file": ingest::STATS_FILE, "xxh3": shards::xxh3_hex(&self.stats_bytes)}),
+        );
+        attr("tokenizer_stats", self.tokenizer_stats.clone());
+        attr(
+            "failed_units",
+            Value::Array(
+                failed
+                    .iter()
+                    .map(
+                        |f| json!({"unit": f.unit, "label": f.label, "error": f.error.to_string()}),
+                    )
+                    .collect(),
+            ),
+        );
+        m.provenance = shards::Provenance {
+            tool: format!("pipeline {}", env!("CARGO_PKG_VERSION")),
+            config_hash: jobs::config_hash(&self.config()),
+            inputs: self.inputs.clone(),
+        };
+        shards::fsio::write_atomic(&self.out.join(ingest::STATS_FILE), &self.stats_bytes)?;
+        m.store(&self.out)?;
+        Ok(())
+    }
+    fn clear_outputs(&self) -> Result<(), JobError> {
+        remove_if_exists(&self.out.join(shards::MANIFEST_FILE))?;
+        remove_if_exists(&self.out.join(ingest::STATS_FILE))?;
+        remove_shards(&self.out, "u").map_err(|e| JobError::io(&self.out, e))
+    }
+}
+
+/// Encodes the chunk dataset `chunk_dir` with the checkpoint in `model_dir`
+/// into the `action_codes` dataset `out` (job state in `out/_jobs/tokenize`).
+pub fn tokenize_codes(
+    model_dir: &Path,
+    chunk_dir: &Path,
+    out: &Path,
+    cfg: CodesConfig,
+    exec: &dyn Executor,
+    opts: &RunOptions,
+) -> Result<JobReport, TokenizeError> {
+    if !model_dir.join("config.json").exists()
+        && model_dir.join(crate::train_run::CHECKPOINTS_DIR).is_dir()
+    {
+        return Err(data_err(
+            model_dir,
+            "no final model here (is training still running?); pass one of its checkpoints/step-* directories to use an intermediate checkpoint",
+        ));
+    }
+    let fact = Fact::load(model_dir)?;
+    let chunks = ChunkDataset::open(chunk_dir)?;
+    let same = |a: &Path, b: &Path| match (a.canonicalize(), b.canonicalize()) {
+        (Ok(x), Ok(y)) => x == y,
+        _ => false,
+    };
+    if same(out, chunk_dir) {
+        return Err(data_err(
+            out,
+            "the codes dataset must not be written into the chunk dataset",
+        ));
+    }
+    std::fs::create_dir_all(out).map_err(|e| TokenizeError::Io {
+        path: out.to_path_buf(),
+        source: e,
+    })?;
+    let job = CodesJob::new(&fact, model_dir, &chunks, out, cfg)?;
+    let dir = out.join(ingest::JOBS_DIR).join(CODES_JOB_DIR);
+    Ok(jobs::run(&job, &dir, exec, opts)?)
+}
+
+/// Code rows read back from an `action_codes` dataset.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct CodeRows {
+    pub chunk_row: Vec<u64>,
+    pub embodiment: Vec<String>,
+    pub codes: Vec<Vec<u32>>,
+}
+
+/// Reads rows `[start, end)` of an `action_codes` dataset (e.g. to decode
+/// them with [`crate::decode_raw`]).
+pub fn read_codes(
+    ds: &shards::ShardDataset,
+    start: u64,
+    end: u64,
+) -> Result<CodeRows, TokenizeError> {
+    if ds.manifest().kind != RecordKind::ActionCodes {
+        return Err(data_err(
+            ds.dir(),
+            format!(
+                "dataset holds {}, expected action_codes",
+                ds.manifest().kind
+            ),
+        ));
+    }
+    let mut out = CodeRows::default();
+    for rb in ds.range(start, end) {
+        let rb = rb?;
+        let get = |name: &str| {
+            rb.column_by_name(name)
+                .ok_or_else(|| data_err(ds.dir(), format!("column `{name}` is missing")))
+        };
+        let rows = get("chunk_row")?
+            .as_any()
+            .downcast_ref::<UInt64Array>()
+            .ok_or_else(|| data_err(ds.dir(), "column `chunk_row` is not u64"))?;
+        let emb = get("embodiment")?
+            .as_any()
+            .downcast_ref::<arrow_array::StringArray>()
+            .ok_or_else(|| data_err(ds.dir(), "column `embodiment` is not utf8"))?;
+        let codes = get("codes")?
+            .as_any()
+            .downcast_ref::<FixedSizeListArray>()
+            .ok_or_else(|| data_err(ds.dir(), "column `codes` is not a fixed-size list"))?;
+        let l = codes.value_length() as usize;
+        let ids = codes
+            .values()
+            .as_any()
+            .downcast_ref::<UInt16Array>()
+            .ok_or_else(|| data_err(ds.dir(), "column `codes` does not hold u16"))?;
+        for i in 0..rb.num_rows() {
+            out.chunk_row.push(rows.value(i));
+            out.embodiment.push(emb.value(i).to_string());
+            out.codes.push(
+                ids.values()[i * l..(i + 1) * l]
+                    .iter()
+                    .map(|&c| c as u32)
+                    .collect(),
+            );
+        }
+    }
+    Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn schema_text_is_the_documented_one() {
+        let s = code_schema(8);
+        let canon = shards::schema_fingerprint(&s);
+        let doc = "chunk_row:u64;dataset:utf8;episode_index:i64;start_frame:i64;embodiment:utf8;codes:fixed_list[8]<item:u16>;instruction:utf8;subtask:utf8?;skill:utf8?;video:list<item:struct<camera:utf8,path:utf8,frame_index:i64,timestamp:f64>?>";
+        assert_eq!(canon, format!("xxh3:{}", shards::xxh3_hex(doc.as_bytes())));
+    }
+}

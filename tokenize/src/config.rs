@@ -1,0 +1,309 @@
+//! Model and training configuration.
+//!
+//! Every size lives in a serde struct so that a checkpoint's `config.json`
+//! fully describes how to rebuild the network; `validate` runs before any
+//! tensor is allocated so that a bad value fails with the field's name rather
+//! than as a shape error deep inside candle.
+
+use serde::{Deserialize, Serialize};
+
+use crate::TokenizeError;
+
+/// Architecture of the FACT tokenizer. `Default` is the CPU-sized model.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct FactConfig {
+    /// H: timesteps per action chunk.
+    pub horizon: usize,
+    /// S: unified action slots per timestep.
+    pub slots: usize,
+    /// L: tokens per chunk (temporal compression H -> L, L <= H).
+    pub code_len: usize,
+    /// Dbits: bits per token; the vocabulary is 2^Dbits.
+    pub code_bits: usize,
+    /// Transformer width of both encoder and decoder.
+    pub d_model: usize,
+    /// Attention heads (d_model must be divisible by it).
+    pub heads: usize,
+    /// MM-DiT blocks in the encoder.
+    pub enc_layers: usize,
+    /// MM-DiT blocks in the decoder.
+    pub dec_layers: usize,
+    /// MLP hidden width = mlp_ratio * d_model.
+    pub mlp_ratio: usize,
+    /// Width of the sinusoidal flow-time features fed to the time MLP (even).
+    pub time_freq_dim: usize,
+    /// Epsilon of every LayerNorm.
+    pub ln_eps: f64,
+    /// Euler steps used by `ActionTokenizer::decode`.
+    pub decode_steps: usize,
+    /// Decode from z = 0 (a deterministic point estimate) instead of seeded noise.
+    pub decode_from_mean: bool,
+}
+
+impl Default for FactConfig {
+    fn default() -> Self {
+        FactConfig {
+            horizon: 30,
+            slots: 49,
+            code_len: 8,
+            code_bits: 12,
+            d_model: 128,
+            heads: 4,
+            enc_layers: 2,
+            dec_layers: 2,
+            mlp_ratio: 4,
+            time_freq_dim: 128,
+            ln_eps: 1e-6,
+            decode_steps: 10,
+            decode_from_mean: false,
+        }
+    }
+}
+
+fn bad(field: &'static str, reason: impl Into<String>) -> TokenizeError {
+    TokenizeError::Config {
+        field,
+        reason: reason.into(),
+    }
+}
+
+impl FactConfig {
+    /// Largest supported Dbits: token ids are `u32` and the decoder's code
+    /// embedding is dense, so 24 bits (16.7M ids) is a generous ceiling.
+    pub const MAX_CODE_BITS: usize = 24;
+
+    pub fn validate(&self) -> Result<(), TokenizeError> {
+        if self.horizon == 0 {
+            return Err(bad("horizon", "must be >= 1"));
+        }
+        if self.slots == 0 {
+            return Err(bad("slots", "must be >= 1"));
+        }
+        if self.code_len == 0 || self.code_len > self.horizon {
+            return Err(bad(
+                "code_len",
+                format!(
+                    "must be in 1..=horizon ({}), got {}",
+                    self.horizon, self.code_len
+                ),
+            ));
+        }
+        if self.code_bits == 0 || self.code_bits > Self::MAX_CODE_BITS {
+            return Err(bad(
+                "code_bits",
+                format!(
+                    "must be in 1..={}, got {}",
+                    Self::MAX_CODE_BITS,
+                    self.code_bits
+                ),
+            ));
+        }
+        if self.heads == 0 {
+            return Err(bad("heads", "must be >= 1"));
+        }
+        if self.d_model == 0 || !self.d_model.is_multiple_of(self.heads) {
+            return Err(bad(
+                "d_model",
+                format!(
+                    "must be a positive multiple of heads ({}), got {}",
+                    self.heads, self.d_model
+                ),
+            ));
+        }
+        if self.enc_layers == 0 {
+            return Err(bad("enc_layers", "must be >= 1"));
+        }
+        if self.dec_layers == 0 {
+            return Err(bad("dec_layers", "must be >= 1"));
+        }
+        if self.mlp_ratio == 0 {
+            return Err(bad("mlp_ratio", "must be >= 1"));
+        }
+        if self.time_freq_dim < 2 || !self.time_freq_dim.is_multiple_of(2) {
+            return Err(bad("time_freq_dim", "must be even and >= 2"));
+        }
+        if !(self.ln_eps > 0.0 && self.ln_eps.is_finite()) {
+            return Err(bad("ln_eps", "must be positive and finite"));
+        }
+        if self.decode_steps == 0 {
+            return Err(bad("decode_steps", "must be >= 1"));
+        }
+        Ok(())
+    }
+
+    /// 2^Dbits.
+    pub fn vocab_size(&self) -> usize {
+        1usize << self.code_bits
+    }
+}
+
+/// How flow times t in [0, 1] (0 = noise, 1 = data) are drawn during training.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
+pub enum TimeSampling {
+    /// t ~ U(0, 1).
+    Uniform,
+    /// t = sigmoid(mean + std * n), n ~ N(0, 1) (SD3's logit-normal).
+    LogitNormal { mean: f64, std: f64 },
+    /// pi0's schedule mapped to this convention: B ~ Beta(1.5, 1), t = 0.999 * (1 - B),
+    /// which puts more mass on noisy times.
+    Pi0Beta,
+}
+
+/// Weights and hyper-parameters of the quantizer losses.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct LossConfig {
+    /// Weight of the LFQ entropy loss (per-sample entropy - gamma * batch entropy).
+    pub entropy_weight: f64,
+    /// Weight of mean((e - sg(c))^2).
+    pub commitment_weight: f64,
+    /// tau in p(bit = +1 | e) = sigmoid(4 * tau * e).
+    pub inv_temperature: f64,
+    /// gamma: weight of the batch (codebook-usage) entropy inside the entropy loss.
+    pub diversity_gamma: f64,
+    /// Up to this many bits the batch code distribution is computed exactly
+    /// over all 2^Dbits codes; above, a per-bit factorised upper bound is used.
+    pub exact_entropy_max_bits: usize,
+}
+
+impl Default for LossConfig {
+    fn default() -> Self {
+        LossConfig {
+            entropy_weight: 0.1,
+            commitment_weight: 0.25,
+            inv_temperature: 100.0,
+            diversity_gamma: 1.0,
+            exact_entropy_max_bits: 16,
+        }
+    }
+}
+
+/// Optimiser, schedule and loss settings for [`crate::FactTrainer`].
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct TrainConfig {
+    /// Peak learning rate.
+    pub lr: f64,
+    /// Linear warmup steps from 0 to `lr`.
+    pub warmup_steps: usize,
+    /// Cosine decay from `lr` to `lr * min_lr_ratio` at `steps`.
+    pub min_lr_ratio: f64,
+    pub beta1: f64,
+    pub beta2: f64,
+    pub adam_eps: f64,
+    /// Decoupled weight decay, applied to matrices only (not biases, positional
+    /// embeddings or query tokens).
+    pub weight_decay: f64,
+    /// Global gradient-norm clip; `None` disables it.
+    pub grad_clip: Option<f64>,
+    /// Batch size the caller should sample (the trainer accepts any size).
+    pub batch_size: usize,
+    /// Total planned optimiser steps (drives the LR schedule).
+    pub steps: usize,
+    /// Seed of weight init and of the trainer's own RNG.
+    pub seed: u64,
+    /// Write a checkpoint every this many steps (0 = never) in `maybe_checkpoint`.
+    pub checkpoint_every: usize,
+    pub time_sampling: TimeSampling,
+    pub loss: LossConfig,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        TrainConfig {
+            lr: 1e-3,
+            warmup_steps: 100,
+            min_lr_ratio: 0.1,
+            beta1: 0.9,
+            beta2: 0.99,
+            adam_eps: 1e-8,
+            weight_decay: 0.01,
+            grad_clip: Some(1.0),
+            batch_size: 64,
+            steps: 2000,
+            seed: 0,
+            checkpoint_every: 500,
+            time_sampling: TimeSampling::LogitNormal {
+                mean: 0.0,
+                std: 1.0,
+            },
+            loss: LossConfig::default(),
+        }
+    }
+}
+
+fn finite_pos(field: &'static str, v: f64) -> Result<(), TokenizeError> {
+    if v > 0.0 && v.is_finite() {
+        Ok(())
+    } else {
+        Err(bad(field, format!("must be positive and finite, got {v}")))
+    }
+}
+
+fn finite_nonneg(field: &'static str, v: f64) -> Result<(), TokenizeError> {
+    if v >= 0.0 && v.is_finite() {
+        Ok(())
+    } else {
+        Err(bad(field, format!("must be >= 0 and finite, got {v}")))
+    }
+}
+
+impl TrainConfig {
+    pub fn validate(&self) -> Result<(), TokenizeError> {
+        finite_pos("lr", self.lr)?;
+        if !(0.0..=1.0).contains(&self.min_lr_ratio) {
+            return Err(bad("min_lr_ratio", "must be in [0, 1]"));
+        }
+        if !(0.0..1.0).contains(&self.beta1) {
+            return Err(bad("beta1", "must be in [0, 1)"));
+        }
+        if !(0.0..1.0).contains(&self.beta2) {
+            return Err(bad("beta2", "must be in [0, 1)"));
+        }
+        finite_pos("adam_eps", self.adam_eps)?;
+        finite_nonneg("weight_decay", self.weight_decay)?;
+        if let Some(c) = self.grad_clip {
+            finite_pos("grad_clip", c)?;
+        }
+        if self.batch_size == 0 {
+            return Err(bad("batch_size", "must be >= 1"));
+        }
+        if self.steps == 0 {
+            return Err(bad("steps", "must be >= 1"));
+        }
+        match self.time_sampling {
+            TimeSampling::LogitNormal { mean, std } => {
+                if !mean.is_finite() {
+                    return Err(bad("time_sampling.mean", "must be finite"));
+                }
+                finite_pos("time_sampling.std", std)?;
+            }
+            TimeSampling::Uniform | TimeSampling::Pi0Beta => {}
+        }
+        let l = &self.loss;
+        finite_nonneg("loss.entropy_weight", l.entropy_weight)?;
+        finite_nonneg("loss.commitment_weight", l.commitment_weight)?;
+        finite_pos("loss.inv_temperature", l.inv_temperature)?;
+        finite_nonneg("loss.diversity_gamma", l.diversity_gamma)?;
+        if l.exact_entropy_max_bits > 20 {
+            return Err(bad(
+                "loss.exact_entropy_max_bits",
+                "must be <= 20 (the exact distribution has 2^bits entries)",
+            ));
+        }
+        Ok(())
+    }
+
+    /// Learning rate at optimiser step `step` (0-based): linear warmup then cosine.
+    pub fn lr_at(&self, step: usize) -> f64 {
+        if step < self.warmup_steps {
+            return self.lr * (step + 1) as f64 / self.warmup_steps as f64;
+        }
+        let span = self.steps.saturating_sub(self.warmup_steps).max(1);
+        let p = ((step - self.warmup_steps) as f64 / span as f64).min(1.0);
+        let cos = 0.5 * (1.0 + (std::f64::consts::PI * p).cos());
+        self.lr * (self.min_lr_ratio + (1.0 - self.min_lr_ratio) * cos)
+    }
+}

@@ -1,0 +1,565 @@
+//! `action_chunks` shard datasets as FACT training data: loading, the
+//! train/validation split and a resumable batch sampler.
+//!
+//! * **Loading.** [`ChunkDataset::open`] verifies every shard's checksum,
+//!   checks the record kind and the exact chunk schema for the manifest's
+//!   horizon, and reads H and S from the manifest attrs. [`ChunkDataset::load`]
+//!   reads the columns FACT needs (`actions`, `action_mask`, `action_valid`,
+//!   `dataset`, `episode_index`, `embodiment`) into memory, about
+//!   `rows * H * S * 4` bytes (211 MB for the 36k chunks of the bundled G1
+//!   data at H = 30).
+//! * **Split by episode.** Chunks of one episode overlap (stride 1 shares
+//!   H - 1 frames), so a per-chunk split would validate on training data.
+//!   An episode goes to validation iff `xxh3_64("<dataset>/<episode_index>")`
+//!   mapped to [0, 1) is below `val_fraction`; the split therefore depends
+//!   only on the episode's identity, never on row order or on which other
+//!   episodes exist. With two or more episodes at least one is held out (the
+//!   one with the smallest hash) and at least one is kept for training (the
+//!   largest).
+//! * **Sampling.** [`BatchSampler`] walks a fresh seeded permutation of the
+//!   training rows per epoch; the batch of optimiser step `k` is positions
+//!   `k * B .. (k + 1) * B` of the concatenated epochs. It is a pure function
+//!   of (seed, step, number of training rows), so a resumed run needs no
+//!   sampler state beyond the step count stored in the checkpoint.
+
+use std::collections::BTreeMap;
+use std::ops::Range;
+use std::path::{Path, PathBuf};
+
+use arrow_array::{Array, BooleanArray, FixedSizeListArray, Float32Array, Int64Array, StringArray};
+use shards::{OpenOptions, RecordKind, ShardDataset};
+
+use crate::rng::Rng;
+use crate::{ChunkBatch, TokenizeError};
+
+/// Seed offset of the sampler's permutations relative to the training seed.
+const SAMPLER_STREAM: u64 = 0x7361_6d70_6c65;
+
+pub(crate) fn data_err(path: &Path, reason: impl Into<String>) -> TokenizeError {
+    TokenizeError::Data {
+        path: path.to_path_buf(),
+        reason: reason.into(),
+    }
+}
+
+/// An opened, verified `action_chunks` dataset.
+pub struct ChunkDataset {
+    dir: PathBuf,
+    ds: ShardDataset,
+    horizon: usize,
+    slots: usize,
+    manifest_xxh3: String,
+}
+
+impl ChunkDataset {
+    /// Opens `dir`, verifying every shard's size and xxh3 against the manifest.
+    pub fn open(dir: &Path) -> Result<Self, TokenizeError> {
+        let ds = ShardDataset::open_with(
+            dir,
+            OpenOptions {
+                verify: true,
+                expect_kind: Some(RecordKind::ActionChunks),
+            },
+        )?;
+        let mpath = dir.join(shards::MANIFEST_FILE);
+        let attr = |k: &str| -> Result<usize, TokenizeError> {
+            ds.manifest()
+                .attrs
+                .get(k)
+                .and_then(|v| v.as_u64())
+                .map(|v| v as usize)
+                .ok_or_else(|| data_err(&mpath, format!("attrs.{k} is missing or not an integer")))
+        };
+        let horizon = attr("horizon")?;
+        let slots = attr("slots")?;
+        if slots != ingest::slots::NUM_SLOTS {
+            return Err(data_err(
+                &mpath,
+                format!(
+                    "attrs.slots is {slots}, this build knows slot table {} with {} slots",
+                    ingest::slots::SLOT_TABLE_VERSION,
+                    ingest::slots::NUM_SLOTS
+                ),
+            ));
+        }
+        let want = shards::schema_fingerprint(&ingest::chunk_schema(horizon));
+        if ds.manifest().schema_fingerprint != want {
+            return Err(data_err(
+                &mpath,
+                format!(
+                    "schema fingerprint {} is not the action_chunks schema for horizon {horizon} ({want})",
+                    ds.manifest().schema_fingerprint
+                ),
+            ));
+        }
+        let bytes = std::fs::read(&mpath).map_err(|e| TokenizeError::Io {
+            path: mpath.clone(),
+            source: e,
+        })?;
+        Ok(ChunkDataset {
+            dir: dir.to_path_buf(),
+            ds,
+            horizon,
+            slots,
+            manifest_xxh3: shards::xxh3_hex(&bytes),
+        })
+    }
+
+    pub fn dir(&self) -> &Path {
+        &self.dir
+    }
+    pub fn shards(&self) -> &ShardDataset {
+        &self.ds
+    }
+    /// H from `attrs.horizon`.
+    pub fn horizon(&self) -> usize {
+        self.horizon
+    }
+    /// S from `attrs.slots`.
+    pub fn slots(&self) -> usize {
+        self.slots
+    }
+    pub fn len(&self) -> u64 {
+        self.ds.len()
+    }
+    pub fn is_empty(&self) -> bool {
+        self.ds.is_empty()
+    }
+    /// xxh3-64 (hex) of the dataset's `manifest.json`: its identity (the
+    /// manifest lists every shard's checksum).
+    pub fn manifest_xxh3(&self) -> &str {
+        &self.manifest_xxh3
+    }
+
+    /// The dataset's normalization statistics (`stats.json` beside the shards).
+    pub fn stats(&self) -> Result<ingest::StatsFile, TokenizeError> {
+        Ok(ingest::StatsFile::load(&self.dir.join(ingest::STATS_FILE))?)
+    }
+
+    /// Reads every row's chunk (actions and masks) and episode identity.
+    pub fn load(&self) -> Result<ChunkSet, TokenizeError> {
+        let (h, s) = (self.horizon, self.slots);
+        let n = self.ds.len() as usize;
+        let mut set = ChunkSet {
+            horizon: h,
+            slots: s,
+            actions: Vec::with_capacity(n * h * s),
+            slot_mask: Vec::with_capacity(n * s),
+            valid: Vec::with_capacity(n * h),
+            embodiment: Vec::with_capacity(n),
+            embodiments: Vec::new(),
+            episode: Vec::with_capacity(n),
+            episodes: Vec::new(),
+        };
+        let mut emb_ids: BTreeMap<String, u32> = BTreeMap::new();
+        let mut ep_ids: BTreeMap<(String, i64), u32> = BTreeMap::new();
+        for batch in self.ds.iter() {
+            let batch = batch?;
+            let cols = ChunkColumns::new(&batch, h, s, &self.dir)?;
+            set.actions.extend_from_slice(cols.actions);
+            for i in 0..batch.num_rows() {
+                for j in 0..s {
+                    set.slot_mask.push(cols.mask.value(i * s + j));
+                }
+                for t in 0..h {
+                    set.valid.push(cols.valid.value(i * h + t));
+                }
+                let emb = cols.embodiment.value(i);
+                let next = emb_ids.len() as u32;
+                let e = *emb_ids.entry(emb.to_string()).or_insert_with(|| {
+                    set.embodiments.push(emb.to_string());
+                    next
+                });
+                set.embodiment.push(e);
+                let key = (cols.dataset.value(i).to_string(), cols.episode.value(i));
+                let next = ep_ids.len() as u32;
+                let id = *ep_ids.entry(key.clone()).or_insert_with(|| {
+                    set.episodes.push(EpisodeKey {
+                        dataset: key.0.clone(),
+                        episode_index: key.1,
+                    });
+                    next
+                });
+                set.episode.push(id);
+            }
+        }
+        Ok(set)
+    }
+}
+
+/// Typed views of the chunk columns of one record batch.
+pub(crate) struct ChunkColumns<'a> {
+    pub actions: &'a [f32],
+    pub mask: &'a BooleanArray,
+    pub valid: &'a BooleanArray,
+    pub dataset: &'a StringArray,
+    pub episode: &'a Int64Array,
+    pub embodiment: &'a StringArray,
+}
+
+fn column<'a, T: 'static>(
+    batch: &'a arrow_array::RecordBatch,
+    name: &str,
+    dir: &Path,
+) -> Result<&'a T, TokenizeError> {
+    batch
+        .column_by_name(name)
+        .and_then(|c| c.as_any().downcast_ref::<T>())
+        .ok_or_else(|| {
+            data_err(
+                dir,
+                format!("column `{name}` is missing or has the wrong type"),
+            )
+        })
+}
+
+fn fixed_values<'a, T: 'static>(
+    batch: &'a arrow_array::RecordBatch,
+    name: &str,
+    width: usize,
+    dir: &Path,
+) -> Result<&'a T, TokenizeError> {
+    let list: &FixedSizeListArray = column(batch, name, dir)?;
+    if list.value_length() as usize != width {
+        return Err(data_err(
+            dir,
+            format!(
+                "column `{name}` has width {}, expected {width}",
+                list.value_length()
+            ),
+        ));
+    }
+    list.values()
+        .as_any()
+        .downcast_ref::<T>()
+        .ok_or_else(|| data_err(dir, format!("column `{name}` has the wrong item type")))
+}
+
+impl<'a> ChunkColumns<'a> {
+    pub fn new(
+        batch: &'a arrow_array::RecordBatch,
+        h: usize,
+        s: usize,
+        dir: &Path,
+    ) -> Result<Self, TokenizeError> {
+        let actions: &Float32Array = fixed_values(batch, "actions", h * s, dir)?;
+        Ok(ChunkColumns {
+            actions: actions.values(),
+            mask: fixed_values(batch, "action_mask", s, dir)?,
+            valid: fixed_values(batch, "action_valid", h, dir)?,
+            dataset: column(batch, "dataset", dir)?,
+            episode: column(batch, "episode_index", dir)?,
+            embodiment: column(batch, "embodiment", dir)?,
+        })
+    }
+}
+
+/// The identity of one episode across datasets.
+#[derive(Clone, Debug, PartialEq, Eq, PartialOrd, Ord)]
+pub struct EpisodeKey {
+    pub dataset: String,
+    pub episode_index: i64,
+}
+
+impl EpisodeKey {
+    /// The episode's position in [0, 1) used by the split.
+    pub fn split_point(&self) -> f64 {
+        let h = xxhash_rust::xxh3::xxh3_64(
+            format!("{}/{}", self.dataset, self.episode_index).as_bytes(),
+        );
+        (h >> 11) as f64 / (1u64 << 53) as f64
+    }
+}
+
+/// Chunks held in memory, flat row-major like [`ChunkBatch`].
+#[derive(Clone, Debug)]
+pub struct ChunkSet {
+    pub horizon: usize,
+    pub slots: usize,
+    /// [n, H, S] normalized actions.
+    pub actions: Vec<f32>,
+    /// [n, S]
+    pub slot_mask: Vec<bool>,
+    /// [n, H]
+    pub valid: Vec<bool>,
+    /// Per row: index into `embodiments`.
+    pub embodiment: Vec<u32>,
+    pub embodiments: Vec<String>,
+    /// Per row: index into `episodes`.
+    pub episode: Vec<u32>,
+    pub episodes: Vec<EpisodeKey>,
+}
+
+/// Which rows train and which validate.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Split {
+    /// Row indices, ascending.
+    pub train: Vec<usize>,
+    /// Row indices, ascending.
+    pub val: Vec<usize>,
+    pub train_episodes: usize,
+    pub val_episodes: usize,
+}
+
+impl ChunkSet {
+    pub fn len(&self) -> usize {
+        self.embodiment.len()
+    }
+    pub fn is_empty(&self) -> bool {
+        self.embodiment.is_empty()
+    }
+
+    /// Memory held by the chunk buffers, in bytes.
+    pub fn bytes(&self) -> usize {
+        self.actions.len() * 4 + self.slot_mask.len() + self.valid.len() + self.embodiment.len() * 8
+    }
+
+    /// The episode split described in the module docs.
+    pub fn split(&self, val_fraction: f64) -> Split {
+        let points: Vec<f64> = self.episodes.iter().map(EpisodeKey::split_point).collect();
+        let mut is_val: Vec<bool> = points.iter().map(|&p| p < val_fraction).collect();
+        if points.len() >= 2 {
+            let order = |a: &usize, b: &usize| points[*a].total_cmp(&points[*b]).then(a.cmp(b));
+            let idx: Vec<usize> = (0..points.len()).collect();
+            if !is_val.iter().any(|&v| v) {
+                let first = *idx.iter().min_by(|a, b| order(a, b)).expect("non-empty");
+                is_val[first] = true;
+            }
+            if is_val.iter().all(|&v| v) {
+                let last = *idx.iter().max_by(|a, b| order(a, b)).expect("non-empty");
+                is_val[last] = false;
+            }
+        } else {
+            is_val.iter_mut().for_each(|v| *v = false);
+        }
+        let mut split = Split {
+            train: Vec::new(),
+            val: Vec::new(),
+            train_episodes: is_val.iter().filter(|&&v| !v).count(),
+            val_episodes: is_val.iter().filter(|&&v| v).count(),
+        };
+        for (row, &ep) in self.episode.iter().enumerate() {
+            if is_val[ep as usize] {
+                split.val.push(row);
+            } else {
+                split.train.push(row);
+            }
+        }
+        split
+    }
+
+    /// Copies `rows` into `out` (reusing its buffers).
+    pub fn gather(&self, rows: &[usize], out: &mut OwnedChunks) {
+        let (h, s) = (self.horizon, self.slots);
+        out.horizon = h;
+        out.slots = s;
+        out.n = rows.len();
+        out.actions.clear();
+        out.slot_mask.clear();
+        out.valid.clear();
+        out.embodiment.clear();
+        for &r in rows {
+            out.actions
+                .extend_from_slice(&self.actions[r * h * s..(r + 1) * h * s]);
+            out.slot_mask
+                .extend_from_slice(&self.slot_mask[r * s..(r + 1) * s]);
+            out.valid.extend_from_slice(&self.valid[r * h..(r + 1) * h]);
+            out.embodiment.push(self.embodiment[r]);
+        }
+    }
+}
+
+/// Owned chunk buffers (a gathered batch).
+#[derive(Clone, Debug, Default)]
+pub struct OwnedChunks {
+    pub actions: Vec<f32>,
+    pub slot_mask: Vec<bool>,
+    pub valid: Vec<bool>,
+    /// Per chunk: index into the source [`ChunkSet::embodiments`].
+    pub embodiment: Vec<u32>,
+    pub n: usize,
+    pub horizon: usize,
+    pub slots: usize,
+}
+
+impl OwnedChunks {
+    pub fn batch(&self) -> ChunkBatch<'_> {
+        ChunkBatch {
+            actions: &self.actions,
+            slot_mask: &self.slot_mask,
+            valid: &self.valid,
+            n: self.n,
+            horizon: self.horizon,
+            slots: self.slots,
+        }
+    }
+}
+
+/// `count` rows spread evenly over `rows` (all of them if there are fewer):
+/// a validation subset that covers every part of the split.
+pub fn strided_subset(rows: &[usize], count: usize) -> Vec<usize> {
+    if rows.len() <= count {
+        return rows.to_vec();
+    }
+    (0..count)
+        .map(|i| rows[(i as u128 * rows.len() as u128 / count as u128) as usize])
+        .collect()
+}
+
+/// Deterministic batches of positions into the training rows; see the module docs.
+#[derive(Clone, Debug)]
+pub struct BatchSampler {
+    n: usize,
+    batch: usize,
+    seed: u64,
+    cache: Vec<(u64, Vec<u32>)>,
+}
+
+impl BatchSampler {
+    /// Batches of `batch` positions in `0..n`, permuted per epoch from `seed`.
+    pub fn new(n: usize, batch: usize, seed: u64) -> Self {
+        assert!(n > 0 && batch > 0, "sampler over no rows");
+        BatchSampler {
+            n,
+            batch,
+            seed,
+            cache: Vec::new(),
+        }
+    }
+
+    fn permutation(&mut self, epoch: u64) -> &[u32] {
+        if let Some(i) = self.cache.iter().position(|(e, _)| *e == epoch) {
+            return &self.cache[i].1;
+        }
+        let mut perm: Vec<u32> = (0..self.n as u32).collect();
+        let mut rng = Rng::stream(self.seed ^ SAMPLER_STREAM, epoch);
+        for i in (1..perm.len()).rev() {
+            // Lemire's multiply-shift: an unbiased-enough index in 0..=i.
+            let j = ((rng.next_u64() as u128 * (i as u128 + 1)) >> 64) as usize;
+            perm.swap(i, j);
+        }
+        if self.cache.len() >= 2 {
+            self.cache.remove(0);
+        }
+        self.cache.push((epoch, perm));
+        &self.cache.last().expect("pushed").1
+    }
+
+    /// Positions (into the training rows) of the batch of optimiser step `step`.
+    pub fn batch_at(&mut self, step: u64) -> Vec<usize> {
+        let start = step as u128 * self.batch as u128;
+        let mut out = Vec::with_capacity(self.batch);
+        let n = self.n as u128;
+        for p in start..start + self.batch as u128 {
+            let epoch = (p / n) as u64;
+            let idx = (p % n) as usize;
+            out.push(self.permutation(epoch)[idx] as usize);
+        }
+        out
+    }
+
+    /// Epochs (fractional) covered after `steps` steps.
+    pub fn epochs(&self, steps: u64) -> f64 {
+        steps as f64 * self.batch as f64 / self.n as f64
+    }
+}
+
+/// Row ranges `[start, end)` of `rows_per_unit` rows covering `0..total`.
+pub fn row_ranges(total: u64, rows_per_unit: u64) -> Vec<Range<u64>> {
+    let mut out = Vec::new();
+    let mut s = 0;
+    while s < total {
+        let e = (s + rows_per_unit).min(total);
+        out.push(s..e);
+        s = e;
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn set_with_episodes(eps: usize, rows_per: usize) -> ChunkSet {
+        let mut set = ChunkSet {
+            horizon: 1,
+            slots: 1,
+            actions: Vec::new(),
+            slot_mask: Vec::new(),
+            valid: Vec::new(),
+            embodiment: Vec::new(),
+            embodiments: vec!["e".into()],
+            episode: Vec::new(),
+            episodes: Vec::new(),
+        };
+        for e in 0..eps {
+            set.episodes.push(EpisodeKey {
+                dataset: "d".into(),
+                episode_index: e as i64,
+            });
+            for _ in 0..rows_per {
+                set.actions.push(e as f32);
+                set.slot_mask.push(true);
+                set.valid.push(true);
+                set.embodiment.push(0);
+                set.episode.push(e as u32);
+            }
+        }
+        set
+    }
+
+    #[test]
+    fn split_is_by_episode_and_never_empty() {
+        for eps in [2, 3, 10, 100] {
+            let set = set_with_episodes(eps, 3);
+            for frac in [0.001, 0.1, 0.5, 0.999] {
+                let sp = set.split(frac);
+                assert!(
+                    sp.val_episodes >= 1 && sp.train_episodes >= 1,
+                    "{eps} {frac}"
+                );
+                assert_eq!(sp.train.len() + sp.val.len(), set.len());
+                for &v in &sp.val {
+                    assert!(sp.train.iter().all(|&t| set.episode[t] != set.episode[v]));
+                }
+            }
+            // Roughly the requested fraction on many episodes.
+            if eps == 100 {
+                let sp = set.split(0.2);
+                assert!((10..=30).contains(&sp.val_episodes), "{}", sp.val_episodes);
+            }
+        }
+        // The split of an episode does not depend on the other episodes.
+        let a = set_with_episodes(50, 1).split(0.3);
+        let b = set_with_episodes(80, 1).split(0.3);
+        assert!(a.val.iter().all(|v| b.val.contains(v)));
+        assert_eq!(set_with_episodes(1, 4).split(0.5).val_episodes, 0);
+    }
+
+    #[test]
+    fn sampler_is_a_pure_function_of_step_and_covers_each_epoch() {
+        let mut a = BatchSampler::new(10, 4, 7);
+        let all: Vec<Vec<usize>> = (0..10).map(|k| a.batch_at(k)).collect();
+        let mut b = BatchSampler::new(10, 4, 7);
+        assert_eq!(b.batch_at(7), all[7]);
+        assert_eq!(b.batch_at(3), all[3]);
+        let flat: Vec<usize> = all.iter().flatten().copied().collect();
+        for epoch in flat.chunks(10).take(4) {
+            let mut e = epoch.to_vec();
+            e.sort_unstable();
+            assert_eq!(e, (0..10).collect::<Vec<_>>());
+        }
+        assert_ne!(flat[..10], flat[10..20]);
+        let mut c = BatchSampler::new(10, 4, 8);
+        assert_ne!(c.batch_at(0), all[0]);
+    }
+
+    #[test]
+    fn strided_subset_and_ranges() {
+        let rows: Vec<usize> = (100..110).collect();
+        assert_eq!(strided_subset(&rows, 20), rows);
+        assert_eq!(strided_subset(&rows, 5), vec![100, 102, 104, 106, 108]);
+        assert_eq!(row_ranges(10, 4), vec![0..4, 4..8, 8..10]);
+        assert!(row_ranges(0, 4).is_empty());
+    }
+}

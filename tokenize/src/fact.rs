@@ -1,0 +1,265 @@
+//! Inference: [`Fact`] loads a checkpoint and implements [`ActionTokenizer`].
+//!
+//! Inference holds its weights as plain tensors, so candle records no
+//! autograd graph. Batches are processed in slices of [`INFER_BATCH`] chunks
+//! to bound memory; decode noise is drawn per chunk index from
+//! `Rng::stream(seed, index)` so the result for chunk `i` does not depend on
+//! that slicing or on the other chunks in the call.
+
+use std::path::Path;
+
+use candle_core::{Device, Tensor};
+
+use crate::checkpoint::{self, CONFIG_FILE, MODEL_FILE};
+use crate::kernels::Kernels;
+use crate::model::{check_params, to_sample_major, to_token_major, FactModel};
+use crate::quant::{check_code, id_to_signs, signs_to_id};
+use crate::rng::Rng;
+use crate::{ActionTokenizer, ChunkBatch, FactConfig, TokenizeError};
+
+/// Chunks per forward pass at inference.
+pub const INFER_BATCH: usize = 256;
+
+/// Where Euler integration starts.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum DecodeNoise {
+    /// z = 0: a deterministic point estimate (the flow's "mean" path).
+    Mean,
+    /// z ~ N(0, I) from a host RNG with this seed (per-chunk streams).
+    Seeded(u64),
+}
+
+/// Options of [`Fact::decode_with`].
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct DecodeOptions {
+    /// Euler steps from t = 0 (noise) to t = 1 (data).
+    pub steps: usize,
+    pub noise: DecodeNoise,
+}
+
+/// The FACT tokenizer ready for inference.
+pub struct Fact {
+    model: FactModel,
+    id: String,
+}
+
+/// Identifier: "fact-L{L}-D{Dbits}-{xxh3 of weights bytes + model config JSON}".
+pub(crate) fn make_id(cfg: &FactConfig, weights: &[u8]) -> String {
+    let mut h = xxhash_rust::xxh3::Xxh3::new();
+    h.update(weights);
+    h.update(&serde_json::to_vec(cfg).unwrap_or_default());
+    format!(
+        "fact-L{}-D{}-{:016x}",
+        cfg.code_len,
+        cfg.code_bits,
+        h.digest()
+    )
+}
+
+/// Latents of a checked batch: [n, L, Dbits] sample-major.
+pub(crate) fn encode_latents(
+    model: &FactModel,
+    chunks: &ChunkBatch,
+) -> Result<Vec<f32>, TokenizeError> {
+    let cfg = &model.cfg;
+    chunks.check(cfg.horizon, cfg.slots)?;
+    let (h, s, l, bits) = (cfg.horizon, cfg.slots, cfg.code_len, cfg.code_bits);
+    let dev = model_device(model);
+    let mut out = Vec::with_capacity(chunks.n * l * bits);
+    let mut start = 0;
+    while start < chunks.n {
+        let bsz = INFER_BATCH.min(chunks.n - start);
+        let (a, _) = to_token_major(
+            &chunks.actions[start * h * s..(start + bsz) * h * s],
+            &chunks.slot_mask[start * s..(start + bsz) * s],
+            &chunks.valid[start * h..(start + bsz) * h],
+            bsz,
+            h,
+            s,
+        );
+        let a = Tensor::from_vec(a, (h * bsz, s), &dev)?;
+        let e = model.encode(&a, bsz)?.flatten_all()?.to_vec1::<f32>()?;
+        out.extend(to_sample_major(&e, bsz, l, bits));
+        start += bsz;
+    }
+    Ok(out)
+}
+
+/// Codes from sample-major latents.
+pub(crate) fn latents_to_codes(lat: &[f32], l: usize, bits: usize) -> Vec<Vec<u32>> {
+    lat.chunks_exact(l * bits)
+        .map(|c| c.chunks_exact(bits).map(signs_to_id).collect())
+        .collect()
+}
+
+pub(crate) fn model_device(model: &FactModel) -> Device {
+    model.device()
+}
+
+/// Euler integration of the flow for sample-major ±1 codes ([n, L, Dbits]).
+/// `index0` is the global index of the first chunk (selects its noise stream).
+pub(crate) fn euler_decode(
+    model: &FactModel,
+    signs: &[f32],
+    n: usize,
+    opts: &DecodeOptions,
+) -> Result<Vec<f32>, TokenizeError> {
+    let cfg = &model.cfg;
+    let (h, s, l, bits) = (cfg.horizon, cfg.slots, cfg.code_len, cfg.code_bits);
+    if opts.steps == 0 {
+        return Err(TokenizeError::Config {
+            field: "decode_steps",
+            reason: "must be >= 1".into(),
+        });
+    }
+    let dev = model_device(model);
+    let mut out = Vec::with_capacity(n * h * s);
+    let mut start = 0;
+    while start < n {
+        let bsz = INFER_BATCH.min(n - start);
+        // Codes to token-major [L*B, Dbits].
+        let mut q = vec![0f32; l * bsz * bits];
+        for b in 0..bsz {
+            for t in 0..l {
+                let src = ((start + b) * l + t) * bits;
+                let dst = (t * bsz + b) * bits;
+                q[dst..dst + bits].copy_from_slice(&signs[src..src + bits]);
+            }
+        }
+        let q = Tensor::from_vec(q, (l * bsz, bits), &dev)?;
+        // Initial noise, token-major [H*B, S].
+        let mut z = vec![0f32; h * bsz * s];
+        if let DecodeNoise::Seeded(seed) = opts.noise {
+            let mut buf = vec![0f32; h * s];
+            for b in 0..bsz {
+                Rng::stream(seed, (start + b) as u64).fill_normal(&mut buf);
+                for t in 0..h {
+                    let dst = (t * bsz + b) * s;
+                    z[dst..dst + s].copy_from_slice(&buf[t * s..(t + 1) * s]);
+                }
+            }
+        }
+        let mut x = Tensor::from_vec(z, (h * bsz, s), &dev)?;
+        let dt = 1.0 / opts.steps as f64;
+        for k in 0..opts.steps {
+            let t = vec![(k as f64 * dt) as f32; bsz];
+            let v = model.velocity(&x, &q, &t)?;
+            x = (x + (v * dt)?)?;
+        }
+        let x = x.flatten_all()?.to_vec1::<f32>()?;
+        out.extend(to_sample_major(&x, bsz, h, s));
+        start += bsz;
+    }
+    Ok(out)
+}
+
+/// Validates codes and expands them to sample-major ±1 signs.
+pub(crate) fn codes_to_signs(
+    cfg: &FactConfig,
+    codes: &[Vec<u32>],
+) -> Result<Vec<f32>, TokenizeError> {
+    let (l, bits) = (cfg.code_len, cfg.code_bits);
+    let mut signs = vec![0f32; codes.len() * l * bits];
+    for (i, code) in codes.iter().enumerate() {
+        check_code(i, code, l, bits)?;
+        for (t, &id) in code.iter().enumerate() {
+            let off = (i * l + t) * bits;
+            id_to_signs(id, &mut signs[off..off + bits]);
+        }
+    }
+    Ok(signs)
+}
+
+impl Fact {
+    /// Loads `dir/model.safetensors` + `dir/config.json` onto the CPU.
+    pub fn load(dir: impl AsRef<Path>) -> Result<Fact, TokenizeError> {
+        Self::load_on(dir, &Device::Cpu)
+    }
+
+    /// Loads a checkpoint onto `device`.
+    pub fn load_on(dir: impl AsRef<Path>, device: &Device) -> Result<Fact, TokenizeError> {
+        let dir = dir.as_ref();
+        let meta = checkpoint::read_meta(dir)?;
+        let path = dir.join(MODEL_FILE);
+        let bytes = checkpoint::read_checked(dir, MODEL_FILE, &meta)?;
+        let params = checkpoint::load_tensors(&path, &bytes, device)?;
+        check_params(&meta.model, &params).map_err(|r| checkpoint::bad(&path, r))?;
+        let model = FactModel::from_params(&meta.model, &params, Kernels::for_device(device))
+            .map_err(|e| checkpoint::bad(&dir.join(CONFIG_FILE), e.to_string()))?;
+        Ok(Fact {
+            id: make_id(&meta.model, &bytes),
+            model,
+        })
+    }
+
+    pub(crate) fn from_model(model: FactModel, weights_bytes: &[u8]) -> Fact {
+        Fact {
+            id: make_id(&model.cfg, weights_bytes),
+            model,
+        }
+    }
+
+    pub fn config(&self) -> &FactConfig {
+        &self.model.cfg
+    }
+
+    /// Continuous latents e before quantisation, flat [n, L, Dbits].
+    pub fn encode_latents(&self, chunks: &ChunkBatch) -> Result<Vec<f32>, TokenizeError> {
+        encode_latents(&self.model, chunks)
+    }
+
+    /// Decode with explicit step count and noise; flat [n, H, S].
+    pub fn decode_with(
+        &self,
+        codes: &[Vec<u32>],
+        opts: &DecodeOptions,
+    ) -> Result<Vec<f32>, TokenizeError> {
+        let signs = codes_to_signs(&self.model.cfg, codes)?;
+        euler_decode(&self.model, &signs, codes.len(), opts)
+    }
+
+    /// The options `ActionTokenizer::decode` uses for `seed`.
+    pub fn default_decode_options(&self, seed: u64) -> DecodeOptions {
+        DecodeOptions {
+            steps: self.model.cfg.decode_steps,
+            noise: if self.model.cfg.decode_from_mean {
+                DecodeNoise::Mean
+            } else {
+                DecodeNoise::Seeded(seed)
+            },
+        }
+    }
+
+    /// Selects the kernel implementation (benchmarks and equivalence tests).
+    #[doc(hidden)]
+    pub fn set_kernels(&mut self, k: Kernels) {
+        self.model.kernels = k;
+    }
+}
+
+impl ActionTokenizer for Fact {
+    fn id(&self) -> String {
+        self.id.clone()
+    }
+
+    fn code_len(&self) -> Option<usize> {
+        Some(self.model.cfg.code_len)
+    }
+
+    fn vocab_size(&self) -> usize {
+        self.model.cfg.vocab_size()
+    }
+
+    fn encode(&self, chunks: &ChunkBatch) -> Result<Vec<Vec<u32>>, TokenizeError> {
+        let lat = encode_latents(&self.model, chunks)?;
+        Ok(latents_to_codes(
+            &lat,
+            self.model.cfg.code_len,
+            self.model.cfg.code_bits,
+        ))
+    }
+
+    fn decode(&self, codes: &[Vec<u32>], seed: u64) -> Result<Vec<f32>, TokenizeError> {
+        self.decode_with(codes, &self.default_decode_options(seed))
+    }
+}

@@ -1,16 +1,21 @@
 #!/usr/bin/env bash
 # The main job end to end on the bundled real Unitree G1 dataset, with the
-# embedded defaults (local executor, local files): ingest -> verify.
+# embedded defaults (local executor, local files):
+#   ingest -> verify -> train the FACT tokenizer (short CPU run) -> tokenize -> verify.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 scripts/setup.sh
 source scripts/env.sh
 cargo build --release -q
 bin="$CARGO_TARGET_DIR/release/pipeline"
-out="${1:-out/demo-g1}"
-"$bin" ingest --config configs/demo-g1.toml --out "$out" "${@:2}"
-"$bin" shards verify "$out"
+"$bin" ingest --config configs/demo-g1.toml --out out/demo-g1 "$@"
+"$bin" shards verify out/demo-g1
+"$bin" train-tokenizer --config configs/fact-demo.toml --data out/demo-g1 --out out/fact-demo
+"$bin" tokenize --model out/fact-demo --data out/demo-g1 --out out/codes-demo
+"$bin" shards verify out/codes-demo
 echo
-echo "Look inside:   $bin shards inspect $out"
-echo "Job progress:  $bin jobs status $out"
-echo "Statistics:    $out/stats.json"
+echo "Chunks:        out/demo-g1   ($bin shards inspect out/demo-g1)"
+echo "Statistics:    out/demo-g1/stats.json"
+echo "Tokenizer:     out/fact-demo (train_report.json: validation MSE)"
+echo "Action codes:  out/codes-demo ($bin shards inspect out/codes-demo)"
+echo "Job progress:  $bin jobs status out/demo-g1"

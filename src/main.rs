@@ -2,6 +2,7 @@
 //! sets up logging, calls one library entry point per subcommand and maps the
 //! outcome to an exit code: 0 success, 1 error, 2 finished with failed units.
 
+use std::io::IsTerminal;
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 use std::time::Duration;
@@ -329,6 +330,7 @@ fn main() -> ExitCode {
                 .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
         )
         .with_writer(std::io::stderr)
+        .with_ansi(std::io::stderr().is_terminal())
         .init();
     let cli = Cli::parse();
     let res = match &cli.cmd {

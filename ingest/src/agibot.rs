@@ -640,13 +640,7 @@ impl Source for Agibot {
         })
     }
     fn meta_inputs(&self) -> Result<Vec<InputFile>, IngestError> {
-        self.meta_files
-            .iter()
-            .map(|p| {
-                let rel = p.strip_prefix(&self.cfg.path).unwrap_or(p);
-                hash_file(p, format!("{}/{}", self.cfg.name, rel.display()))
-            })
-            .collect()
+        crate::source::meta_inputs_of(&self.cfg.name, &self.cfg.path, &self.meta_files)
     }
     fn episodes(&self) -> &[EpisodeRef] {
         &self.refs

@@ -18,7 +18,6 @@
 //!   back as errors, never panics; the library's own error printing is
 //!   silenced by `hdf5-metno`.
 
-use std::io::Read;
 use std::path::{Path, PathBuf};
 
 use hdf5::types::TypeDescriptor;
@@ -226,22 +225,11 @@ impl H5 {
 
 /// Size and xxh3 of a whole file, streamed (never held in memory).
 pub(crate) fn hash_file(path: &Path, rel: String) -> Result<InputFile, IngestError> {
-    let mut f = std::fs::File::open(path).map_err(|e| IngestError::io(path, e))?;
-    let mut h = xxhash_rust::xxh3::Xxh3::new();
-    let mut buf = vec![0u8; 1 << 20];
-    let mut bytes = 0u64;
-    loop {
-        let n = f.read(&mut buf).map_err(|e| IngestError::io(path, e))?;
-        if n == 0 {
-            break;
-        }
-        h.update(&buf[..n]);
-        bytes += n as u64;
-    }
+    let (bytes, xxh3) = shards::fsio::file_xxh3(path)?;
     Ok(InputFile {
         path: rel,
         bytes,
-        xxh3: format!("{:016x}", h.digest()),
+        xxh3,
     })
 }
 

@@ -1048,18 +1048,7 @@ impl Source for Rlds {
         })
     }
     fn meta_inputs(&self) -> Result<Vec<InputFile>, IngestError> {
-        self.meta_files
-            .iter()
-            .map(|p| {
-                let bytes = std::fs::read(p).map_err(|e| IngestError::io(p, e))?;
-                let rel = p.strip_prefix(&self.cfg.path).unwrap_or(p);
-                Ok(InputFile {
-                    path: format!("{}/{}", self.cfg.name, rel.display()),
-                    bytes: bytes.len() as u64,
-                    xxh3: shards::xxh3_hex(&bytes),
-                })
-            })
-            .collect()
+        crate::source::meta_inputs_of(&self.cfg.name, &self.cfg.path, &self.meta_files)
     }
     fn episodes(&self) -> &[EpisodeRef] {
         &self.refs

@@ -165,6 +165,27 @@ pub trait Source: Send + Sync {
     ) -> Result<(), IngestError>;
 }
 
+/// Size and xxh3 of a source's metadata files for provenance, each named
+/// `<source name>/<path under the source root>` (hashed streaming).
+pub(crate) fn meta_inputs_of(
+    name: &str,
+    root: &std::path::Path,
+    files: &[PathBuf],
+) -> Result<Vec<InputFile>, IngestError> {
+    files
+        .iter()
+        .map(|p| {
+            let (bytes, xxh3) = shards::fsio::file_xxh3(p)?;
+            let rel = p.strip_prefix(root).unwrap_or(p);
+            Ok(InputFile {
+                path: format!("{name}/{}", rel.display()),
+                bytes,
+                xxh3,
+            })
+        })
+        .collect()
+}
+
 /// Open the source a config entry describes.
 pub fn open_source(cfg: &crate::SourceConfig) -> Result<Box<dyn Source>, IngestError> {
     match cfg.kind {

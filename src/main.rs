@@ -12,6 +12,7 @@ use clap::{Args, Parser, Subcommand};
 
 mod inspect;
 mod tokenize_cmd;
+mod vqa_cmd;
 
 #[derive(Parser)]
 #[command(
@@ -30,6 +31,8 @@ enum Cmd {
     Ingest(IngestArgs),
     /// Compute per-embodiment normalization statistics only.
     Stats(IngestArgs),
+    /// Convert VQA conversation files (LLaVA, ShareGPT, ERIQ) into vqa shards.
+    IngestVqa(vqa_cmd::IngestVqaArgs),
     /// Job folders.
     Jobs {
         #[command(subcommand)]
@@ -336,6 +339,7 @@ fn main() -> ExitCode {
     let res = match &cli.cmd {
         Cmd::Ingest(a) => cmd_ingest(a),
         Cmd::Stats(a) => cmd_stats(a),
+        Cmd::IngestVqa(a) => vqa_cmd::cmd_ingest_vqa(a),
         Cmd::Jobs {
             cmd: JobsCmd::Status { dir },
         } => cmd_jobs_status(dir),

@@ -349,7 +349,7 @@ pub(crate) fn agibot_slots(i: usize, o: &AgibotOptions) -> Result<SlotMap, Inges
     })
 }
 
-fn valid_id(s: &str) -> bool {
+pub(crate) fn valid_id(s: &str) -> bool {
     !s.is_empty()
         && s.len() <= 128
         && s.bytes()

@@ -305,7 +305,8 @@ impl Job for ChunkJob<'_> {
             }
         }
         let prefix = format!("u{:06}", unit.id);
-        remove_unit_shards(&self.plan.out, &prefix).map_err(|e| UnitFailure::new(e.to_string()))?;
+        shards::fsio::remove_shards_with_prefix(&self.plan.out, &prefix)
+            .map_err(|e| UnitFailure::new(e.to_string()))?;
         let schema = chunk_schema(cfg.chunk.horizon);
         let mut writer = ShardWriter::new(&self.plan.out, &prefix, schema, cfg.shards.clone())
             .map_err(|e| UnitFailure::new(e.to_string()))?;
@@ -438,26 +439,11 @@ impl Job for ChunkJob<'_> {
     }
     fn clear_outputs(&self) -> Result<(), JobError> {
         remove_if_exists(&self.plan.out.join(shards::MANIFEST_FILE))?;
-        remove_unit_shards(&self.plan.out, "u").map_err(|e| JobError::Commit(e.to_string()))
+        Ok(shards::fsio::remove_shards_with_prefix(
+            &self.plan.out,
+            "u",
+        )?)
     }
-}
-
-/// Remove shard files (and temporaries) whose names start with `prefix`.
-fn remove_unit_shards(dir: &Path, prefix: &str) -> std::io::Result<()> {
-    let entries = match std::fs::read_dir(dir) {
-        Ok(e) => e,
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(()),
-        Err(e) => return Err(e),
-    };
-    for e in entries {
-        let p = e?.path();
-        let name = p.file_name().and_then(|n| n.to_str()).unwrap_or("");
-        let is_shard = name.ends_with(".parquet") || name.ends_with(".parquet.tmp");
-        if is_shard && name.starts_with(prefix) {
-            std::fs::remove_file(&p)?;
-        }
-    }
-    Ok(())
 }
 
 // ---------------------------------------------------------------- driver

@@ -20,6 +20,7 @@ pub mod slots;
 mod source;
 pub mod stats;
 pub mod tfrecord;
+mod vqa;
 
 pub use chunk::{chunk_schema, ChunkBatchBuilder, UnifiedEpisode};
 pub use config::{
@@ -30,3 +31,7 @@ pub use error::IngestError;
 pub use job::{compute_stats, ingest, IngestOutcome, IngestPlan, JOBS_DIR, STATS_FILE};
 pub use source::{open_source, Episode, EpisodeRef, Segment, Source, VideoStream};
 pub use stats::{Field, Normalizer, StatsFile};
+pub use vqa::{
+    ingest_vqa, vqa_schema, OnBadRecord, VqaCategory, VqaConfig, VqaFileConfig, VqaFormat, VqaJob,
+    MAX_BAD_RECORDS,
+};

@@ -72,6 +72,26 @@ pub fn remove_stale_tmp(dir: &Path) -> Result<usize, ShardError> {
     Ok(n)
 }
 
+/// Remove the shard files (`*.parquet`) and their temporaries in `dir`
+/// whose names start with `prefix`: what a work unit clears before it
+/// rewrites its shards, so a redone unit never leaves stale parts behind.
+pub fn remove_shards_with_prefix(dir: &Path, prefix: &str) -> Result<(), ShardError> {
+    let entries = match fs::read_dir(dir) {
+        Ok(e) => e,
+        Err(e) if e.kind() == io::ErrorKind::NotFound => return Ok(()),
+        Err(e) => return Err(ShardError::io(dir, e)),
+    };
+    for entry in entries {
+        let p = entry.map_err(|e| ShardError::io(dir, e))?.path();
+        let name = p.file_name().and_then(|n| n.to_str()).unwrap_or("");
+        let is_shard = name.ends_with(".parquet") || name.ends_with(".parquet.tmp");
+        if is_shard && name.starts_with(prefix) {
+            fs::remove_file(&p).map_err(|e| ShardError::io(&p, e))?;
+        }
+    }
+    Ok(())
+}
+
 /// xxh3-64 and size of a file, streamed so memory stays bounded.
 pub fn file_xxh3(path: &Path) -> Result<(u64, String), ShardError> {
     use std::io::Read;

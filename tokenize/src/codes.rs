@@ -319,10 +319,7 @@ impl<'a> CodesJob<'a> {
         ctx: &UnitContext,
     ) -> Result<(Vec<WrittenShard>, u64), TokenizeError> {
         let prefix = format!("u{unit:06}");
-        remove_shards(&self.out, &prefix).map_err(|e| TokenizeError::Io {
-            path: self.out.clone(),
-            source: e,
-        })?;
+        shards::fsio::remove_shards_with_prefix(&self.out, &prefix)?;
         let mut writer = ShardWriter::new(
             &self.out,
             &prefix,
@@ -377,24 +374,6 @@ impl<'a> CodesJob<'a> {
         }
         Ok((writer.finish()?, rows))
     }
-}
-
-/// Removes shard files (and temporaries) of `dir` whose names start with `prefix`.
-fn remove_shards(dir: &Path, prefix: &str) -> std::io::Result<()> {
-    let entries = match std::fs::read_dir(dir) {
-        Ok(e) => e,
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(()),
-        Err(e) => return Err(e),
-    };
-    for e in entries {
-        let p = e?.path();
-        let name = p.file_name().and_then(|n| n.to_str()).unwrap_or("");
-        let is_shard = name.ends_with(".parquet") || name.ends_with(".parquet.tmp");
-        if is_shard && name.starts_with(prefix) {
-            std::fs::remove_file(&p)?;
-        }
-    }
-    Ok(())
 }
 
 fn remove_if_exists(p: &Path) -> Result<(), JobError> {
@@ -523,7 +502,7 @@ impl Job for CodesJob<'_> {
     fn clear_outputs(&self) -> Result<(), JobError> {
         remove_if_exists(&self.out.join(shards::MANIFEST_FILE))?;
         remove_if_exists(&self.out.join(ingest::STATS_FILE))?;
-        remove_shards(&self.out, "u").map_err(|e| JobError::io(&self.out, e))
+        Ok(shards::fsio::remove_shards_with_prefix(&self.out, "u")?)
     }
 }
 

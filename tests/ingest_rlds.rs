@@ -16,19 +16,6 @@ fn bridge() -> PathBuf {
     repo().join("tests/data/rlds-bridge-debug/1.0.0")
 }
 
-fn ingest(cfg: &Path, out: &Path, extra: &[&str]) -> std::process::Output {
-    let mut args = vec![
-        "ingest",
-        "--config",
-        cfg.to_str().unwrap(),
-        "--out",
-        out.to_str().unwrap(),
-        "--no-progress",
-    ];
-    args.extend_from_slice(extra);
-    run(&args)
-}
-
 /// Byte range of every record's data, found by walking the TFRecord framing
 /// here (u64 length, u32 CRC, data, u32 CRC), independently of the reader.
 fn record_spans(bytes: &[u8]) -> Vec<std::ops::Range<usize>> {

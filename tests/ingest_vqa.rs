@@ -83,16 +83,7 @@ fn rows(dir: &Path) -> Vec<Row> {
 }
 
 fn ingest_vqa(cfg: &Path, out: &Path, extra: &[&str]) -> std::process::Output {
-    let mut args = vec![
-        "ingest-vqa",
-        "--config",
-        cfg.to_str().unwrap(),
-        "--out",
-        out.to_str().unwrap(),
-        "--no-progress",
-    ];
-    args.extend_from_slice(extra);
-    run(&args)
+    job_command("ingest-vqa", cfg, out, extra)
 }
 
 /// A config with `data_root` and `[[files]]` entries `(path, format,

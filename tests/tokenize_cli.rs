@@ -16,14 +16,7 @@ use serde_json::Value;
 fn ingest_g1(dir: &Path, episodes: usize) -> PathBuf {
     let cfg = g1_config(dir, &g1(), episodes, 1000);
     let out = dir.join("chunks");
-    let o = run(&[
-        "ingest",
-        "--config",
-        cfg.to_str().unwrap(),
-        "--out",
-        out.to_str().unwrap(),
-        "--no-progress",
-    ]);
+    let o = ingest(&cfg, &out, &[]);
     assert!(o.status.success(), "{}", text(&o));
     out
 }

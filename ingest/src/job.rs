@@ -417,23 +417,8 @@ impl Job for ChunkJob<'_> {
         );
         attr(&mut m, "episodes", json!(episodes));
         attr(&mut m, "frames", json!(frames));
-        attr(
-            &mut m,
-            "failed_units",
-            Value::Array(
-                failed
-                    .iter()
-                    .map(
-                        |f| json!({"unit": f.unit, "label": f.label, "error": f.error.to_string()}),
-                    )
-                    .collect(),
-            ),
-        );
-        m.provenance = shards::Provenance {
-            tool: format!("pipeline {}", env!("CARGO_PKG_VERSION")),
-            config_hash: jobs::config_hash(&self.config()),
-            inputs: inputs.into_values().collect(),
-        };
+        attr(&mut m, "failed_units", jobs::failed_units_attr(failed));
+        m.provenance = jobs::provenance(&self.config(), inputs.into_values().collect());
         m.store(&self.plan.out)?;
         Ok(())
     }

@@ -157,6 +157,29 @@ pub trait Job: Sync {
     }
 }
 
+/// The `failed_units` manifest attribute every committing job writes: one
+/// `{unit, label, error}` per unit that failed within the failure budget.
+pub fn failed_units_attr(failed: &[ErrorRecord]) -> serde_json::Value {
+    serde_json::Value::Array(
+        failed
+            .iter()
+            .map(|f| serde_json::json!({"unit": f.unit, "label": f.label, "error": f.error.to_string()}))
+            .collect(),
+    )
+}
+
+/// Provenance of a dataset committed by a job with this config.
+pub fn provenance(
+    config: &serde_json::Value,
+    inputs: Vec<shards::InputFile>,
+) -> shards::Provenance {
+    shards::Provenance {
+        tool: format!("pipeline {}", env!("CARGO_PKG_VERSION")),
+        config_hash: config_hash(config),
+        inputs,
+    }
+}
+
 /// xxh3 of the canonical JSON of a config.
 pub fn config_hash(config: &serde_json::Value) -> String {
     shards::xxh3_hex(&serde_json::to_vec(config).expect("config serializes"))

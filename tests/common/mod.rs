@@ -24,8 +24,14 @@ pub fn run(args: &[&str]) -> Output {
 
 /// `pipeline ingest --config CFG --out OUT --no-progress EXTRA...`
 pub fn ingest(cfg: &Path, out: &Path, extra: &[&str]) -> Output {
+    job_command("ingest", cfg, out, extra)
+}
+
+/// `pipeline CMD --config CFG --out OUT --no-progress EXTRA...` for any
+/// config-driven job subcommand.
+pub fn job_command(cmd: &str, cfg: &Path, out: &Path, extra: &[&str]) -> Output {
     let mut args = vec![
-        "ingest",
+        cmd,
         "--config",
         cfg.to_str().unwrap(),
         "--out",

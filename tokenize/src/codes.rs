@@ -479,22 +479,8 @@ impl Job for CodesJob<'_> {
             json!({"file": ingest::STATS_FILE, "xxh3": shards::xxh3_hex(&self.stats_bytes)}),
         );
         attr("tokenizer_stats", self.tokenizer_stats.clone());
-        attr(
-            "failed_units",
-            Value::Array(
-                failed
-                    .iter()
-                    .map(
-                        |f| json!({"unit": f.unit, "label": f.label, "error": f.error.to_string()}),
-                    )
-                    .collect(),
-            ),
-        );
-        m.provenance = shards::Provenance {
-            tool: format!("pipeline {}", env!("CARGO_PKG_VERSION")),
-            config_hash: jobs::config_hash(&self.config()),
-            inputs: self.inputs.clone(),
-        };
+        attr("failed_units", jobs::failed_units_attr(failed));
+        m.provenance = jobs::provenance(&self.config(), self.inputs.clone());
         shards::fsio::write_atomic(&self.out.join(ingest::STATS_FILE), &self.stats_bytes)?;
         m.store(&self.out)?;
         Ok(())

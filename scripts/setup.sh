@@ -22,7 +22,7 @@ if ! command -v cargo >/dev/null 2>&1; then
   echo "setup: a Rust toolchain (cargo, rustc >= 1.91) is required: https://rustup.rs" >&2
   exit 1
 fi
-if ! "$PIPELINE_PYTHON" -c "import numpy, pyarrow, polars, h5py" >/dev/null 2>&1; then
+if ! "$PIPELINE_PYTHON" -c "import numpy, pyarrow, polars, h5py, rosbags, scipy, tokenizers" >/dev/null 2>&1; then
   echo "setup: creating Python venv $PIPELINE_VENV" >&2
   rm -rf "$PIPELINE_VENV"
   python3 -m venv "$PIPELINE_VENV"

@@ -16,6 +16,7 @@ mod hdf5util;
 mod job;
 mod lerobot;
 mod rlds;
+pub mod ros;
 pub mod slots;
 mod source;
 pub mod stats;

@@ -10,7 +10,11 @@ use std::time::Duration;
 use anyhow::{bail, Context, Result};
 use clap::{Args, Parser, Subcommand};
 
+mod bag_cmd;
 mod inspect;
+mod mix_cmd;
+mod report_cmd;
+mod slurm_cmd;
 mod tokenize_cmd;
 mod vqa_cmd;
 
@@ -33,6 +37,11 @@ enum Cmd {
     Stats(IngestArgs),
     /// Convert VQA conversation files (LLaVA, ShareGPT, ERIQ) into vqa shards.
     IngestVqa(vqa_cmd::IngestVqaArgs),
+    /// Robot recordings (ROS 1/2 bags, MCAP): topics, and decoded messages.
+    Bag {
+        #[command(subcommand)]
+        cmd: bag_cmd::BagCmd,
+    },
     /// Job folders.
     Jobs {
         #[command(subcommand)]
@@ -47,6 +56,17 @@ enum Cmd {
     TrainTokenizer(tokenize_cmd::TrainTokenizerArgs),
     /// Encode an action-chunk dataset into action-code shards with a FACT checkpoint.
     Tokenize(tokenize_cmd::TokenizeArgs),
+    /// Tokenizer reports (`report recon`: FACT vs VQ vs FAST vs binning).
+    Report {
+        #[command(subcommand)]
+        cmd: report_cmd::ReportCmd,
+    },
+    /// Write a curriculum stage's mixed training stream (resumable job).
+    Mix(mix_cmd::MixArgs),
+    /// Print the resume cursor of a stage at a step.
+    MixCursor(mix_cmd::CursorArgs),
+    /// Build template embodied VQA (vqa shards) from an action-chunk dataset.
+    MakeEmbodiedVqa(mix_cmd::EmbodiedArgs),
 }
 
 #[derive(Args, Clone)]
@@ -64,6 +84,8 @@ struct RunArgs {
     /// No progress bar even on a terminal.
     #[arg(long)]
     no_progress: bool,
+    #[command(flatten)]
+    exec: slurm_cmd::ExecutorArgs,
 }
 
 #[derive(Args)]
@@ -88,6 +110,9 @@ struct IngestArgs {
 enum JobsCmd {
     /// Planned, done and failed units of the jobs in a dataset or job folder.
     Status { dir: PathBuf },
+    /// Run one task of a job folder's worker plan (started by --executor slurm,
+    /// or by a Kubernetes Indexed Job for --executor external).
+    Worker(slurm_cmd::WorkerArgs),
 }
 
 #[derive(Subcommand)]
@@ -103,7 +128,7 @@ enum ShardsCmd {
     },
 }
 
-fn run_options(a: &RunArgs) -> Result<(jobs::LocalExecutor, jobs::RunOptions)> {
+fn run_options(a: &RunArgs) -> Result<(slurm_cmd::CliExecutor, jobs::RunOptions)> {
     let delay = match std::env::var("PIPELINE_UNIT_DELAY_MS") {
         Ok(v) => Duration::from_millis(
             v.parse()
@@ -112,7 +137,7 @@ fn run_options(a: &RunArgs) -> Result<(jobs::LocalExecutor, jobs::RunOptions)> {
         Err(_) => Duration::ZERO,
     };
     Ok((
-        jobs::LocalExecutor::new(a.workers),
+        slurm_cmd::executor(a.workers, &a.exec)?,
         jobs::RunOptions {
             max_failures: a.max_failures,
             force: a.force,
@@ -159,6 +184,9 @@ fn print_report(r: &jobs::JobReport) {
         r.items,
         r.elapsed_s
     );
+    if let Some(q) = &r.queued {
+        println!("  queued: {q}");
+    }
     for f in &r.failed {
         println!("  FAILED {f}");
     }
@@ -167,7 +195,7 @@ fn print_report(r: &jobs::JobReport) {
 fn exit_for<'a>(reports: impl Iterator<Item = &'a jobs::JobReport>) -> ExitCode {
     let mut code = 0u8;
     for r in reports {
-        if !r.committed {
+        if !r.committed && !r.submitted() {
             return ExitCode::from(1);
         }
         if !r.failed.is_empty() {
@@ -343,6 +371,9 @@ fn main() -> ExitCode {
         Cmd::Jobs {
             cmd: JobsCmd::Status { dir },
         } => cmd_jobs_status(dir),
+        Cmd::Jobs {
+            cmd: JobsCmd::Worker(a),
+        } => slurm_cmd::cmd_worker(a),
         Cmd::Shards {
             cmd: ShardsCmd::Verify { dir },
         } => cmd_verify(dir),
@@ -351,6 +382,11 @@ fn main() -> ExitCode {
         } => inspect::inspect(dir, *rows),
         Cmd::TrainTokenizer(a) => tokenize_cmd::cmd_train_tokenizer(a),
         Cmd::Tokenize(a) => tokenize_cmd::cmd_tokenize(a),
+        Cmd::Report { cmd } => report_cmd::cmd_report(cmd),
+        Cmd::Mix(a) => mix_cmd::cmd_mix(a),
+        Cmd::MixCursor(a) => mix_cmd::cmd_mix_cursor(a),
+        Cmd::MakeEmbodiedVqa(a) => mix_cmd::cmd_make_embodied_vqa(a),
+        Cmd::Bag { cmd } => bag_cmd::run(cmd),
     };
     match res {
         Ok(code) => code,

@@ -36,6 +36,9 @@ pub enum IngestError {
     },
     #[error("config: {field}: {reason}")]
     Config { field: String, reason: String },
+    /// A robot recording (ROS bag, MCAP) that could not be read or decoded.
+    #[error(transparent)]
+    Recording(#[from] crate::ros::RosError),
     #[error(transparent)]
     Shards(#[from] shards::ShardError),
     #[error(transparent)]
@@ -107,6 +110,7 @@ impl IngestError {
                 record: None,
                 reason: reason.clone(),
             },
+            IngestError::Recording(e) => e.to_failure(),
             other => jobs::UnitFailure::new(other.to_string()),
         }
     }

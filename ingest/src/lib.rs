@@ -7,14 +7,16 @@
 
 mod agibot;
 mod aloha;
+mod bag;
 mod chunk;
 mod columns;
 mod config;
 mod error;
-mod example_proto;
+pub mod example_proto;
 mod hdf5util;
 mod job;
 mod lerobot;
+pub mod resample;
 mod rlds;
 pub mod ros;
 pub mod slots;
@@ -25,8 +27,9 @@ mod vqa;
 
 pub use chunk::{chunk_schema, ChunkBatchBuilder, UnifiedEpisode};
 pub use config::{
-    ActionSource, AgibotOptions, AlohaOptions, AlohaVariant, ChunkConfig, ColumnMap, IngestConfig,
-    KeySlots, QuatOrder, SlotMap, SourceConfig, SourceKind, UnitConfig,
+    ActionSource, AgibotOptions, AlohaOptions, AlohaVariant, BagOptions, ChunkConfig, Clock,
+    ColumnMap, IngestConfig, KeySlots, QuatOrder, SlotMap, SourceConfig, SourceKind, TopicMap,
+    UnitConfig,
 };
 pub use error::IngestError;
 pub use job::{compute_stats, ingest, IngestOutcome, IngestPlan, JOBS_DIR, STATS_FILE};

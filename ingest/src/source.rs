@@ -193,5 +193,6 @@ pub fn open_source(cfg: &crate::SourceConfig) -> Result<Box<dyn Source>, IngestE
         crate::SourceKind::Rlds => Ok(Box::new(crate::rlds::Rlds::open(cfg)?)),
         crate::SourceKind::Agibot => Ok(Box::new(crate::agibot::Agibot::open(cfg)?)),
         crate::SourceKind::Aloha => Ok(Box::new(crate::aloha::Aloha::open(cfg)?)),
+        crate::SourceKind::Bag => Ok(Box::new(crate::bag::BagSource::open(cfg)?)),
     }
 }

@@ -17,12 +17,16 @@ mod diff;
 mod executor;
 mod progress;
 mod runner;
+pub mod slurm;
 mod state;
+pub mod worker;
 
 pub use diff::config_diff;
-pub use executor::{Executor, LocalExecutor};
+pub use executor::{Dispatch, Executor, JobContext, LocalExecutor, Role};
 pub use runner::{run, RunOptions};
+pub use slurm::{SlurmExecutor, SlurmOptions};
 pub use state::{status, stored_config, ErrorRecord, JobReport, JobStatus, UnitRecord, JOB_FILE};
+pub use worker::{ExternalExecutor, WorkerCommand, WorkerExecutor, WorkerPlan};
 
 use std::path::PathBuf;
 

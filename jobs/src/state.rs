@@ -46,11 +46,19 @@ pub struct ErrorRecord {
     pub label: String,
     pub config_hash: String,
     pub error: UnitFailure,
+    /// The log of the worker process that ran the unit, for units run by a
+    /// cluster executor.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub log: Option<String>,
 }
 
 impl std::fmt::Display for ErrorRecord {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        write!(f, "unit {} ({}): {}", self.unit, self.label, self.error)
+        write!(f, "unit {} ({}): {}", self.unit, self.label, self.error)?;
+        if let Some(log) = &self.log {
+            write!(f, " [log: {log}]")?;
+        }
+        Ok(())
     }
 }
 
@@ -58,7 +66,9 @@ pub(crate) struct JobDir {
     pub dir: PathBuf,
 }
 
-fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> Result<Option<T>, JobError> {
+pub(crate) fn read_json<T: serde::de::DeserializeOwned>(
+    path: &Path,
+) -> Result<Option<T>, JobError> {
     match fs::read(path) {
         Ok(b) => serde_json::from_slice(&b)
             .map(Some)
@@ -71,7 +81,7 @@ fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> Result<Option<T>, J
     }
 }
 
-fn write_json<T: Serialize>(path: &Path, value: &T) -> Result<(), JobError> {
+pub(crate) fn write_json<T: Serialize>(path: &Path, value: &T) -> Result<(), JobError> {
     let mut bytes = serde_json::to_vec_pretty(value).expect("job state serializes");
     bytes.push(b'\n');
     shards::fsio::write_atomic(path, &bytes)?;
@@ -166,12 +176,20 @@ pub struct JobReport {
     /// Units not run because the failure budget was exhausted.
     pub not_run: usize,
     pub committed: bool,
+    /// Set when the units were queued on a cluster and a later process
+    /// commits: where they went (job ids, how to follow them).
+    pub queued: Option<String>,
     pub rows: u64,
     pub items: u64,
     pub elapsed_s: f64,
 }
 
 impl JobReport {
+    /// Whether the units were handed to a cluster that commits later.
+    pub fn submitted(&self) -> bool {
+        self.queued.is_some()
+    }
+
     pub fn success(&self) -> bool {
         self.committed && self.failed.is_empty()
     }

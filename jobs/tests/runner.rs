@@ -190,3 +190,149 @@ fn a_unit_whose_output_vanished_is_redone() {
     assert_eq!((r.skipped, r.ran), (2, 1));
     assert!(out.path().join("unit-1.txt").exists());
 }
+
+/// A cluster in miniature: each task of the worker plan runs as a worker
+/// (its own `jobs::run` with a `WorkerExecutor`), except the tasks in `lost`,
+/// whose workers die before recording anything.
+struct FakeCluster<'a> {
+    job: &'a Squares,
+    units_per_task: usize,
+    lost: Vec<usize>,
+}
+
+impl jobs::Executor for FakeCluster<'_> {
+    fn name(&self) -> &str {
+        "fake-cluster"
+    }
+    fn execute(
+        &self,
+        _pending: &[&UnitSpec],
+        _run_one: &(dyn Fn(&UnitSpec) + Sync),
+    ) -> Result<(), JobError> {
+        unreachable!("units run in workers")
+    }
+    fn dispatch(
+        &self,
+        ctx: &jobs::JobContext,
+        pending: &[&UnitSpec],
+        _run_one: &(dyn Fn(&UnitSpec) + Sync),
+    ) -> Result<jobs::Dispatch, JobError> {
+        let cmd = jobs::WorkerCommand {
+            exe: "/bin/false".into(),
+            args: vec![],
+            cwd: "/".into(),
+        };
+        let plan = jobs::WorkerPlan::new(ctx, pending, self.units_per_task, cmd);
+        plan.write(ctx.job_dir)?;
+        let loaded = jobs::WorkerPlan::load(ctx.job_dir)?;
+        assert_eq!(loaded, plan);
+        for (t, units) in loaded.tasks.iter().enumerate() {
+            if self.lost.contains(&t) {
+                continue;
+            }
+            let w = jobs::WorkerExecutor::new(ctx.job_dir.to_path_buf(), units.clone(), 1);
+            let r = jobs::run(self.job, ctx.job_dir, &w, &opts())?;
+            assert!(!r.committed, "a worker never commits");
+            assert_eq!(r.planned, units.len());
+        }
+        Ok(jobs::Dispatch::RanElsewhere)
+    }
+    fn unit_log(&self, job_dir: &Path, unit: u32) -> Option<PathBuf> {
+        Some(job_dir.join(format!("log-of-{unit}")))
+    }
+}
+
+#[test]
+fn units_run_by_workers_are_read_back_from_the_folder() {
+    let out = tempfile::tempdir().unwrap();
+    let jd = out.path().join("_job");
+    let job = Squares::new(out.path(), 7, 1, vec![2]);
+    // 7 units, 3 per task: tasks [0,1,2] [3,4,5] [6]; the worker of task 1 dies.
+    let cluster = FakeCluster {
+        job: &job,
+        units_per_task: 3,
+        lost: vec![1],
+    };
+    let r = jobs::run(&job, &jd, &cluster, &opts()).unwrap();
+    assert!(r.committed);
+    assert_eq!(r.done, 3);
+    assert_eq!(r.ran, 4, "units whose worker recorded an outcome");
+    let failed: Vec<u32> = r.failed.iter().map(|f| f.unit).collect();
+    assert_eq!(failed, vec![2, 3, 4, 5]);
+    assert_eq!(r.failed[0].error.reason, "value is NaN");
+    assert!(r.failed[1].error.reason.contains("no outcome recorded"));
+    assert_eq!(
+        r.failed[1].log.as_deref(),
+        Some(jd.join("log-of-3").to_str().unwrap())
+    );
+    assert!(r.failed[1].to_string().contains("[log: "));
+    // The worker-recorded failure got its log too, on disk as well.
+    assert!(r.failed[0].log.is_some());
+    let st = jobs::status(&jd).unwrap();
+    assert_eq!(st.failed.len(), 4);
+    assert!(st.failed.iter().all(|f| f.log.is_some()));
+    let all = std::fs::read_to_string(out.path().join("all.txt")).unwrap();
+    assert_eq!(all, "0\n1\n36\nfailed 4\n");
+
+    // Resubmission runs only the units without a valid marker.
+    job.bad.lock().unwrap().clear();
+    let cluster = FakeCluster {
+        job: &job,
+        units_per_task: 2,
+        lost: vec![],
+    };
+    let r = jobs::run(&job, &jd, &cluster, &opts()).unwrap();
+    assert!(r.success());
+    assert_eq!((r.skipped, r.ran), (3, 4));
+    let all = std::fs::read_to_string(out.path().join("all.txt")).unwrap();
+    assert_eq!(all, "0\n1\n4\n9\n16\n25\n36\nfailed 0\n");
+}
+
+#[test]
+fn a_worker_passes_through_other_jobs_and_refuses_changed_ones() {
+    let out = tempfile::tempdir().unwrap();
+    let jd = out.path().join("_job");
+    let job = Squares::new(out.path(), 4, 1, vec![]);
+    jobs::run(&job, &jd, &LocalExecutor::new(1), &opts()).unwrap();
+    let before = std::fs::read_to_string(out.path().join("all.txt")).unwrap();
+    std::fs::remove_file(out.path().join("all.txt")).unwrap();
+
+    // A worker of some other job folder reads this finished job, runs and
+    // commits nothing.
+    let other = out.path().join("elsewhere");
+    std::fs::create_dir_all(&other).unwrap();
+    let w = jobs::WorkerExecutor::new(other, vec![0], 1);
+    let runs = job.runs.load(Ordering::SeqCst);
+    let r = jobs::run(&job, &jd, &w, &opts()).unwrap();
+    assert!(r.committed);
+    assert_eq!((r.done, r.ran), (4, 0));
+    assert_eq!(job.runs.load(Ordering::SeqCst), runs);
+    assert!(!out.path().join("all.txt").exists());
+    std::fs::write(out.path().join("all.txt"), before).unwrap();
+
+    // A worker whose job differs from the folder's refuses to run.
+    let changed = Squares::new(out.path(), 4, 2, vec![]);
+    let mine = jobs::WorkerExecutor::new(jd.clone(), vec![1], 1);
+    let err = jobs::run(&changed, &jd, &mine, &opts()).unwrap_err();
+    assert!(
+        err.to_string()
+            .contains("changed after its units were submitted"),
+        "{err}"
+    );
+    // An unfinished job cannot be passed through.
+    let bigger = out.path().join("_job2");
+    let job2 = Squares::new(out.path(), 3, 5, vec![1]);
+    let lost = FakeCluster {
+        job: &job2,
+        units_per_task: 1,
+        lost: vec![0, 1, 2],
+    };
+    // Plan it (every worker lost), then make unit 0 look never dispatched.
+    jobs::run(&job2, &bigger, &lost, &opts()).unwrap();
+    std::fs::remove_file(bigger.join("failed/000000.json")).unwrap();
+    let err = jobs::run(&job2, &bigger, &w, &opts()).unwrap_err();
+    assert!(
+        err.to_string().contains("1 of 3 units have no outcome"),
+        "{err}"
+    );
+}

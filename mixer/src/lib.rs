@@ -4,6 +4,28 @@
 //! (ingest -> shards -> tokenize -> shards -> mixer) and reads only shard
 //! datasets, so it never depends on how the shards were made.
 //!
-//! The stream implementation lands with the mixing stage; this crate exists
-//! now so the workspace has its final shape and the CLI a stable home for
-//! `pipeline mix`.
+//! The stream is a pure function of (config, position): exact per-batch
+//! quotas ([`quota`]), a keyed O(1) permutation per source epoch ([`perm`])
+//! and a fixed slot layout per batch make any step of any rank computable
+//! without replay, which is what resuming a long training run and sharding
+//! it over ranks and data-loader workers need. Writing the stream is a job
+//! ([`write_stream`]) so it resumes and parallelizes like every other stage.
+
+mod config;
+mod embodied;
+mod error;
+mod job;
+pub mod perm;
+pub mod quota;
+mod source;
+mod stream;
+
+pub use config::{MixConfig, Rule, SourceDef, StageConfig, StageSource, TokenConfig, WeightBy};
+pub use embodied::{make_embodied_vqa, EmbodiedOptions, EmbodiedReport};
+pub use error::MixError;
+pub use job::{
+    mixed_schema, samples_batch, write_stream, MixJob, WriteOptions, MIX_FORMAT_VERSION,
+    MIX_JOB_DIR,
+};
+pub use source::{load_source, render_actions, ActionInfo, LoadedSource, Observation, SampleBody};
+pub use stream::{Cursor, Mixer, Sample, Slot, SourcePlan, CURSOR_FORMAT, CURSOR_VERSION};

@@ -30,7 +30,10 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), ShardError> {
         let _ = fs::remove_file(&tmp);
         return Err(ShardError::io(&tmp, e));
     }
-    publish(&tmp, path)
+    crate::crash::point("atomic.before_rename");
+    fs::rename(&tmp, path).map_err(|e| ShardError::io(path, e))?;
+    crate::crash::point("atomic.after_rename");
+    sync_dir(path.parent().unwrap_or(Path::new(".")))
 }
 
 /// Rename a fully written and synced temporary file onto its final name and

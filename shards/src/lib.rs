@@ -10,6 +10,7 @@
 //!
 //! The layout is specified in FORMAT.md (format `vla-shards`, version 1).
 
+pub mod crash;
 mod error;
 pub mod fsio;
 mod manifest;

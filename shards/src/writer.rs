@@ -180,6 +180,7 @@ impl ShardWriter {
             .map_err(|e| ShardError::io(&open.tmp, e.into_error()))?;
         file.sync_all().map_err(|e| ShardError::io(&open.tmp, e))?;
         drop(file);
+        crate::crash::point("shard.before_publish");
         fsio::publish(&open.tmp, &self.dir.join(&open.name))?;
         self.written.push(WrittenShard {
             file: open.name,
@@ -236,6 +237,7 @@ impl ShardWriter {
                 open.writer
                     .flush()
                     .map_err(|e| ShardError::parquet(&open.tmp, e))?;
+                crate::crash::point("shard.row_group");
             }
             let full_rows = open.rows >= self.limits.max_rows;
             let full_bytes =

@@ -68,7 +68,9 @@ pub(crate) fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), TokenizeErro
         f.write_all(bytes).map_err(|e| io_err(&tmp, e))?;
         f.sync_all().map_err(|e| io_err(&tmp, e))?;
     }
+    shards::crash::point("atomic.before_rename");
     std::fs::rename(&tmp, path).map_err(|e| io_err(path, e))?;
+    shards::crash::point("atomic.after_rename");
     if let Some(dir) = path.parent() {
         // Make the rename itself durable (best effort where directories
         // cannot be opened, e.g. some non-Unix platforms).

@@ -9,10 +9,32 @@ use serde::{Deserialize, Serialize};
 
 use crate::TokenizeError;
 
+/// Which decoder a model has (and so how it is trained and decodes).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ModelKind {
+    /// FACT: rectified-flow decoder, Euler integration.
+    #[default]
+    Flow,
+    /// The VQ-MSE ablation: same encoder and quantizer, a deterministic
+    /// decoder trained with plain reconstruction MSE (see [`crate::vq`]).
+    Vq,
+}
+
+impl ModelKind {
+    pub fn is_flow(&self) -> bool {
+        *self == ModelKind::Flow
+    }
+}
+
 /// Architecture of the FACT tokenizer. `Default` is the CPU-sized model.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct FactConfig {
+    /// Decoder kind. Omitted from serialized configs when `flow`, so FACT
+    /// checkpoints, run identities and tokenizer ids are unchanged by it.
+    #[serde(skip_serializing_if = "ModelKind::is_flow")]
+    pub kind: ModelKind,
     /// H: timesteps per action chunk.
     pub horizon: usize,
     /// S: unified action slots per timestep.
@@ -44,6 +66,7 @@ pub struct FactConfig {
 impl Default for FactConfig {
     fn default() -> Self {
         FactConfig {
+            kind: ModelKind::Flow,
             horizon: 30,
             slots: 49,
             code_len: 8,

@@ -15,7 +15,7 @@ use crate::kernels::Kernels;
 use crate::model::{check_params, to_sample_major, to_token_major, FactModel};
 use crate::quant::{check_code, id_to_signs, signs_to_id};
 use crate::rng::Rng;
-use crate::{ActionTokenizer, ChunkBatch, FactConfig, TokenizeError};
+use crate::{ActionTokenizer, ChunkBatch, FactConfig, ModelKind, TokenizeError};
 
 /// Chunks per forward pass at inference.
 pub const INFER_BATCH: usize = 256;
@@ -43,13 +43,18 @@ pub struct Fact {
     id: String,
 }
 
-/// Identifier: "fact-L{L}-D{Dbits}-{xxh3 of weights bytes + model config JSON}".
+/// Identifier: "fact-L{L}-D{Dbits}-{xxh3 of weights bytes + model config JSON}"
+/// ("vq-..." for the VQ ablation).
 pub(crate) fn make_id(cfg: &FactConfig, weights: &[u8]) -> String {
     let mut h = xxhash_rust::xxh3::Xxh3::new();
     h.update(weights);
     h.update(&serde_json::to_vec(cfg).unwrap_or_default());
+    let prefix = match cfg.kind {
+        ModelKind::Flow => "fact",
+        ModelKind::Vq => "vq",
+    };
     format!(
-        "fact-L{}-D{}-{:016x}",
+        "{prefix}-L{}-D{}-{:016x}",
         cfg.code_len,
         cfg.code_bits,
         h.digest()
@@ -96,6 +101,65 @@ pub(crate) fn model_device(model: &FactModel) -> Device {
     model.device()
 }
 
+/// Sample-major ±1 codes ([n, L, Dbits]) to token-major [L*B, Dbits] for
+/// the chunks `start..start + bsz`.
+fn codes_token_major(
+    signs: &[f32],
+    start: usize,
+    bsz: usize,
+    l: usize,
+    bits: usize,
+    dev: &Device,
+) -> Result<Tensor, TokenizeError> {
+    let mut q = vec![0f32; l * bsz * bits];
+    for b in 0..bsz {
+        for t in 0..l {
+            let src = ((start + b) * l + t) * bits;
+            let dst = (t * bsz + b) * bits;
+            q[dst..dst + bits].copy_from_slice(&signs[src..src + bits]);
+        }
+    }
+    Ok(Tensor::from_vec(q, (l * bsz, bits), dev)?)
+}
+
+/// Decodes sample-major ±1 codes with the model's decoder: Euler
+/// integration for FACT, one forward pass for VQ (which ignores `opts`).
+pub(crate) fn decode_signs(
+    model: &FactModel,
+    signs: &[f32],
+    n: usize,
+    opts: &DecodeOptions,
+) -> Result<Vec<f32>, TokenizeError> {
+    match model.cfg.kind {
+        ModelKind::Flow => euler_decode(model, signs, n, opts),
+        ModelKind::Vq => direct_decode(model, signs, n),
+    }
+}
+
+/// The VQ decoder's reconstruction of sample-major ±1 codes, [n, H, S].
+pub(crate) fn direct_decode(
+    model: &FactModel,
+    signs: &[f32],
+    n: usize,
+) -> Result<Vec<f32>, TokenizeError> {
+    let cfg = &model.cfg;
+    let (h, s, l, bits) = (cfg.horizon, cfg.slots, cfg.code_len, cfg.code_bits);
+    let dev = model_device(model);
+    let mut out = Vec::with_capacity(n * h * s);
+    let mut start = 0;
+    while start < n {
+        let bsz = INFER_BATCH.min(n - start);
+        let q = codes_token_major(signs, start, bsz, l, bits, &dev)?;
+        let x = model
+            .decode_direct(&q, bsz)?
+            .flatten_all()?
+            .to_vec1::<f32>()?;
+        out.extend(to_sample_major(&x, bsz, h, s));
+        start += bsz;
+    }
+    Ok(out)
+}
+
 /// Euler integration of the flow for sample-major ±1 codes ([n, L, Dbits]).
 /// `index0` is the global index of the first chunk (selects its noise stream).
 pub(crate) fn euler_decode(
@@ -117,16 +181,7 @@ pub(crate) fn euler_decode(
     let mut start = 0;
     while start < n {
         let bsz = INFER_BATCH.min(n - start);
-        // Codes to token-major [L*B, Dbits].
-        let mut q = vec![0f32; l * bsz * bits];
-        for b in 0..bsz {
-            for t in 0..l {
-                let src = ((start + b) * l + t) * bits;
-                let dst = (t * bsz + b) * bits;
-                q[dst..dst + bits].copy_from_slice(&signs[src..src + bits]);
-            }
-        }
-        let q = Tensor::from_vec(q, (l * bsz, bits), &dev)?;
+        let q = codes_token_major(signs, start, bsz, l, bits, &dev)?;
         // Initial noise, token-major [H*B, S].
         let mut z = vec![0f32; h * bsz * s];
         if let DecodeNoise::Seeded(seed) = opts.noise {
@@ -208,14 +263,15 @@ impl Fact {
         encode_latents(&self.model, chunks)
     }
 
-    /// Decode with explicit step count and noise; flat [n, H, S].
+    /// Decode with explicit step count and noise; flat [n, H, S]. A VQ
+    /// model decodes deterministically and ignores `opts`.
     pub fn decode_with(
         &self,
         codes: &[Vec<u32>],
         opts: &DecodeOptions,
     ) -> Result<Vec<f32>, TokenizeError> {
         let signs = codes_to_signs(&self.model.cfg, codes)?;
-        euler_decode(&self.model, &signs, codes.len(), opts)
+        decode_signs(&self.model, &signs, codes.len(), opts)
     }
 
     /// The options `ActionTokenizer::decode` uses for `seed`.

@@ -86,6 +86,7 @@
 //! host RNG, and the trainer's RNG state is part of every checkpoint so that
 //! an interrupted run resumes bit-identically.
 
+pub mod baselines;
 mod checkpoint;
 pub mod codes;
 mod config;
@@ -95,19 +96,22 @@ pub mod kernels;
 mod model;
 pub mod quant;
 mod raw;
+pub mod report;
 mod rng;
 mod synth;
 mod train;
 pub mod train_run;
+pub mod vq;
 
 use std::path::PathBuf;
 
-pub use config::{FactConfig, LossConfig, TimeSampling, TrainConfig};
+pub use config::{FactConfig, LossConfig, ModelKind, TimeSampling, TrainConfig};
 pub use fact::{DecodeNoise, DecodeOptions, Fact};
 pub use kernels::Kernels;
 pub use rng::{Rng, RngState};
 pub use synth::SyntheticChunks;
 pub use train::{FactTrainer, LossParts, NamedValues, ValidationReport};
+pub use vq::Vq;
 
 pub use codes::{code_schema, read_codes, tokenize_codes, CodeRows, CodesConfig, CodesJob};
 pub use data::{BatchSampler, ChunkDataset, ChunkSet, OwnedChunks, Split};

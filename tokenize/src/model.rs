@@ -40,7 +40,7 @@ use candle_core::{DType, Device, Result, Tensor};
 
 use crate::kernels::{self, Kernels};
 use crate::rng::Rng;
-use crate::FactConfig;
+use crate::{FactConfig, ModelKind};
 
 /// How a parameter is initialised.
 #[derive(Clone, Copy, Debug)]
@@ -149,6 +149,10 @@ pub(crate) fn param_specs(cfg: &FactConfig) -> Vec<ParamSpec> {
         );
     }
     lin_specs(&mut v, "enc.out", d, cfg.code_bits, true, Init::Xavier);
+    if cfg.kind == ModelKind::Vq {
+        direct_decoder_specs(&mut v, cfg);
+        return v;
+    }
     // Decoder.
     lin_specs(&mut v, "dec.in", cfg.slots, d, false, Init::Xavier);
     emb_spec(&mut v, "dec.pos", vec![cfg.horizon, d], Init::Sinusoidal);
@@ -187,6 +191,35 @@ pub(crate) fn param_specs(cfg: &FactConfig) -> Vec<ParamSpec> {
     lin_specs(&mut v, "dec.final.mod", d, 2 * d, true, Init::Zeros);
     lin_specs(&mut v, "dec.out", d, cfg.slots, true, Init::Xavier);
     v
+}
+
+/// The VQ decoder: the encoder's block structure mirrored. Stream A is H
+/// learned query tokens (initialised to the sinusoidal table so that they
+/// start distinct), stream B the embedded code tokens; there is no flow time
+/// and so no AdaLN modulation, and in the last block the code stream only
+/// supplies keys and values.
+fn direct_decoder_specs(v: &mut Vec<ParamSpec>, cfg: &FactConfig) {
+    let d = cfg.d_model;
+    emb_spec(v, "dec.queries", vec![cfg.horizon, d], Init::Sinusoidal);
+    lin_specs(v, "dec.code", cfg.code_bits, d, false, Init::Xavier);
+    emb_spec(v, "dec.code_pos", vec![cfg.code_len, d], Init::Sinusoidal);
+    for i in 0..cfg.dec_layers {
+        let last = i + 1 == cfg.dec_layers;
+        let b_role = if last {
+            StreamRole::KvOnly
+        } else {
+            StreamRole::Full
+        };
+        stream_specs(
+            v,
+            &format!("dec.blocks.{i}.a"),
+            cfg,
+            StreamRole::Full,
+            false,
+        );
+        stream_specs(v, &format!("dec.blocks.{i}.b"), cfg, b_role, false);
+    }
+    lin_specs(v, "dec.out", d, cfg.slots, true, Init::Xavier);
 }
 
 fn sinusoidal(positions: usize, d: usize) -> Vec<f32> {
@@ -306,6 +339,22 @@ struct Decoder {
     out: Linear,
 }
 
+/// The deterministic decoder of the VQ ablation ([`direct_decoder_specs`]).
+#[derive(Clone)]
+struct DirectDecoder {
+    queries: Tensor,
+    code: Linear,
+    code_pos: Tensor,
+    blocks: Vec<Block>,
+    out: Linear,
+}
+
+#[derive(Clone)]
+enum Dec {
+    Flow(Decoder),
+    Direct(DirectDecoder),
+}
+
 /// The network. Parameters are plain tensors; the trainer builds it from
 /// `Var` tensors (same ids, so gradients can be looked up), inference from
 /// loaded tensors (no graph is recorded).
@@ -314,7 +363,7 @@ pub(crate) struct FactModel {
     pub cfg: FactConfig,
     pub kernels: Kernels,
     enc: Encoder,
-    dec: Decoder,
+    dec: Dec,
 }
 
 struct Lookup<'a> {
@@ -433,6 +482,7 @@ impl FactModel {
                 b: lk.stream(&format!("enc.blocks.{i}.b"), StreamRole::Full, false)?,
             });
         }
+        let modulated = cfg.kind == ModelKind::Flow;
         let mut dec_blocks = Vec::new();
         for i in 0..cfg.dec_layers {
             let last = i + 1 == cfg.dec_layers;
@@ -442,10 +492,30 @@ impl FactModel {
                 StreamRole::Full
             };
             dec_blocks.push(Block {
-                a: lk.stream(&format!("dec.blocks.{i}.a"), StreamRole::Full, true)?,
-                b: lk.stream(&format!("dec.blocks.{i}.b"), b_role, true)?,
+                a: lk.stream(&format!("dec.blocks.{i}.a"), StreamRole::Full, modulated)?,
+                b: lk.stream(&format!("dec.blocks.{i}.b"), b_role, modulated)?,
             });
         }
+        let dec = match cfg.kind {
+            ModelKind::Flow => Dec::Flow(Decoder {
+                input: lk.lin("dec.in", false)?,
+                pos: lk.get("dec.pos")?,
+                code: lk.lin("dec.code", false)?,
+                code_pos: lk.get("dec.code_pos")?,
+                time1: lk.lin("dec.time.fc1", true)?,
+                time2: lk.lin("dec.time.fc2", true)?,
+                blocks: dec_blocks,
+                final_mod: lk.lin("dec.final.mod", true)?,
+                out: lk.lin("dec.out", true)?,
+            }),
+            ModelKind::Vq => Dec::Direct(DirectDecoder {
+                queries: lk.get("dec.queries")?,
+                code: lk.lin("dec.code", false)?,
+                code_pos: lk.get("dec.code_pos")?,
+                blocks: dec_blocks,
+                out: lk.lin("dec.out", true)?,
+            }),
+        };
         Ok(FactModel {
             cfg: cfg.clone(),
             kernels,
@@ -456,17 +526,7 @@ impl FactModel {
                 blocks: enc_blocks,
                 out: lk.lin("enc.out", true)?,
             },
-            dec: Decoder {
-                input: lk.lin("dec.in", false)?,
-                pos: lk.get("dec.pos")?,
-                code: lk.lin("dec.code", false)?,
-                code_pos: lk.get("dec.code_pos")?,
-                time1: lk.lin("dec.time.fc1", true)?,
-                time2: lk.lin("dec.time.fc2", true)?,
-                blocks: dec_blocks,
-                final_mod: lk.lin("dec.final.mod", true)?,
-                out: lk.lin("dec.out", true)?,
-            },
+            dec,
         })
     }
 
@@ -573,7 +633,8 @@ impl FactModel {
         fc2.fwd(&fc1.fwd_gelu(x, self.kernels)?)
     }
 
-    /// One encoder block (plain pre-norm residual, no conditioning).
+    /// One unconditioned block (plain pre-norm residual): every encoder block
+    /// and every block of the VQ decoder.
     fn enc_block(
         &self,
         blk: &Block,
@@ -593,7 +654,7 @@ impl FactModel {
             },
             Qkv {
                 t: blk.b.qkv.fwd(&hb)?,
-                has_q: true,
+                has_q: blk.b.role == StreamRole::Full,
                 rows: xb.dim(0)?,
             },
         ];
@@ -686,7 +747,11 @@ impl FactModel {
     /// `q` ([L*B, Dbits], token-major) and flow times `t` (len B) -> [H*B, S].
     pub fn velocity(&self, x: &Tensor, q: &Tensor, t: &[f32]) -> Result<Tensor> {
         let bsz = t.len();
-        let dec = &self.dec;
+        let Dec::Flow(dec) = &self.dec else {
+            return Err(candle_core::Error::Msg(
+                "velocity of a model without a flow decoder".into(),
+            ));
+        };
         let d = self.d();
         let temb = time_features(t, self.cfg.time_freq_dim, x.device())?;
         let c = dec.time2.fwd(&dec.time1.fwd(&temb)?.silu()?)?;
@@ -706,6 +771,33 @@ impl FactModel {
             self.kernels,
         )?;
         dec.out.fwd(&h)
+    }
+}
+
+impl FactModel {
+    /// The VQ decoder's reconstruction for codes `q` ([L*B, Dbits],
+    /// token-major) -> token-major actions [H*B, S].
+    pub fn decode_direct(&self, q: &Tensor, bsz: usize) -> Result<Tensor> {
+        let Dec::Direct(dec) = &self.dec else {
+            return Err(candle_core::Error::Msg(
+                "direct decode of a model with a flow decoder".into(),
+            ));
+        };
+        let d = self.d();
+        let h = self.cfg.horizon;
+        let mut xa = dec
+            .queries
+            .unsqueeze(1)?
+            .broadcast_as((h, bsz, d))?
+            .contiguous()?
+            .reshape((h * bsz, d))?;
+        let mut xb = self.embed(&dec.code, &dec.code_pos, q, bsz)?;
+        for blk in &dec.blocks {
+            (xa, xb) = self.enc_block(blk, &xa, &xb, bsz)?;
+        }
+        let _ = xb;
+        dec.out
+            .fwd(&kernels::layer_norm(&xa, self.cfg.ln_eps, self.kernels)?)
     }
 }
 

@@ -19,19 +19,20 @@ use candle_core::{DType, Device, Tensor, Var};
 use serde::{Deserialize, Serialize};
 
 use crate::checkpoint::{self, CheckpointMeta, CONFIG_FILE, FORMAT, MODEL_FILE, OPT_FILE, VERSION};
-use crate::fact::{self, euler_decode, DecodeNoise, DecodeOptions, Fact};
+use crate::fact::{self, decode_signs, DecodeNoise, DecodeOptions, Fact};
 use crate::kernels::{self, Kernels};
 use crate::model::{check_params, init_tensors, param_specs, to_token_major, FactModel};
 use crate::quant;
 use crate::rng::Rng;
-use crate::{ChunkBatch, FactConfig, TimeSampling, TokenizeError, TrainConfig};
+use crate::{ChunkBatch, FactConfig, ModelKind, TimeSampling, TokenizeError, TrainConfig};
 
 /// Scalar diagnostics of one training step.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct LossParts {
     /// flow + entropy_weight * entropy + commitment_weight * commitment.
     pub total: f32,
-    /// Masked rectified-flow velocity MSE.
+    /// Masked rectified-flow velocity MSE (FACT), or the masked
+    /// reconstruction MSE of the deterministic decoder (VQ).
     pub flow: f32,
     /// per_sample_entropy - gamma * batch_entropy.
     pub entropy: f32,
@@ -220,6 +221,19 @@ impl FactTrainer {
         let (n, h, s) = (batch.n, cfg.horizon, cfg.slots);
         let (a, mask) = to_token_major(batch.actions, batch.slot_mask, batch.valid, n, h, s);
         let count: f64 = mask.iter().map(|&m| m as f64).sum();
+        if cfg.kind == ModelKind::Vq {
+            // No flow: reconstruct the chunk directly; the RNG is not used.
+            let dev = &self.device;
+            let a = Tensor::from_vec(a, (h * n, s), dev)?;
+            let mask = Tensor::from_vec(mask, (h * n, s), dev)?;
+            let m = &self.model;
+            let e = m.encode(&a, n)?;
+            let c = quant::hard_sign(&e)?;
+            let q = quant::straight_through(&e, &c)?;
+            let recon = m.decode_direct(&q, n)?;
+            let mse = kernels::masked_mse(&recon, &a, &mask, count, m.kernels)?;
+            return self.quantizer_losses(mse, e, c);
+        }
         // Flow times per chunk, then noise, both from the trainer's RNG.
         let t: Vec<f32> = (0..n)
             .map(|_| sample_time(&self.train_cfg.time_sampling, rng))
@@ -253,6 +267,17 @@ impl FactTrainer {
         let q = quant::straight_through(&e, &c)?;
         let v = m.velocity(&xt, &q, &t)?;
         let flow = kernels::masked_mse(&v, &target, &mask, count, m.kernels)?;
+        self.quantizer_losses(flow, e, c)
+    }
+
+    /// Adds the LFQ entropy and commitment losses on latents `e` (hard
+    /// codes `c`) to the decoder's loss `flow`.
+    fn quantizer_losses(
+        &self,
+        flow: Tensor,
+        e: Tensor,
+        c: Tensor,
+    ) -> Result<Forward, TokenizeError> {
         let lc = &self.train_cfg.loss;
         let ent = quant::lfq_entropy(&e, lc.inv_temperature, lc.exact_entropy_max_bits)?;
         let entropy = (&ent.per_sample - (&ent.batch * lc.diversity_gamma)?)?;
@@ -428,7 +453,7 @@ impl FactTrainer {
             (acc / cnt.max(1.0)) as f32
         };
         let steps = cfg.decode_steps;
-        let mean = euler_decode(
+        let mean = decode_signs(
             &model,
             &signs,
             batch.n,
@@ -437,7 +462,7 @@ impl FactTrainer {
                 noise: DecodeNoise::Mean,
             },
         )?;
-        let sampled = euler_decode(
+        let sampled = decode_signs(
             &model,
             &signs,
             batch.n,

@@ -752,8 +752,12 @@ pub fn train_tokenizer(
             out.display()
         )),
         None => rep.info(format!(
-            "{}: training FACT L={} Dbits={} d={} layers {}+{} for {total} steps, batch {}",
+            "{}: training {} L={} Dbits={} d={} layers {}+{} for {total} steps, batch {}",
             out.display(),
+            match cfg.model.kind {
+                crate::ModelKind::Flow => "FACT",
+                crate::ModelKind::Vq => "VQ-MSE",
+            },
             cfg.model.code_len,
             cfg.model.code_bits,
             cfg.model.d_model,
@@ -785,6 +789,7 @@ pub fn train_tokenizer(
         }
         trainer.save_checkpoint(&tmp)?;
         write_json(&tmp.join(PROGRESS_FILE), progress)?;
+        shards::crash::point("checkpoint.before_publish");
         if final_dir.exists() {
             std::fs::remove_dir_all(&final_dir).map_err(|e| io_err(&final_dir, e))?;
         }

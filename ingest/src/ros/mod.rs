@@ -17,10 +17,51 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
+pub mod cdr;
+pub mod decoder;
+mod fast;
+pub mod mcap;
 pub mod msgdef;
+#[cfg(feature = "python")]
+pub mod python;
+pub mod ros1ser;
+pub mod rosbag1;
+pub mod rosbag2;
 pub mod value;
 
+pub use decoder::{Decoder, DefinitionSource};
+pub use mcap::McapBag;
+pub use rosbag2::Rosbag2;
 pub use value::Value;
+
+/// Opens a recording by what `path` is: a ROS 2 bag directory (with
+/// `metadata.yaml`), an `.mcap` file, a `.db3` file, or a ROS 1 `.bag`.
+pub fn open_bag(path: &Path) -> Result<Box<dyn BagFile>, RosError> {
+    if path.is_dir() {
+        if path.join("metadata.yaml").is_file() {
+            return Ok(Box::new(Rosbag2::open(path)?));
+        }
+        return Err(RosError::unsupported(
+            path,
+            "a directory without metadata.yaml is not a ROS 2 bag",
+        ));
+    }
+    if !path.exists() {
+        return Err(RosError::io(
+            path,
+            std::io::Error::new(std::io::ErrorKind::NotFound, "no such file or directory"),
+        ));
+    }
+    match path.extension().and_then(|e| e.to_str()) {
+        Some("mcap") => Ok(Box::new(McapBag::open(path)?)),
+        Some("db3") => Ok(Box::new(Rosbag2::open(path)?)),
+        Some("bag") => Ok(Box::new(rosbag1::Ros1Bag::open(path)?)),
+        _ => Err(RosError::unsupported(
+            path,
+            "not a recording: expected a ROS 2 bag directory, .mcap, .db3 or .bag",
+        )),
+    }
+}
 
 /// How a connection's message bytes are serialized.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize)]
@@ -30,6 +71,35 @@ pub enum Encoding {
     Cdr,
     /// ROS 1 serialization (little endian, no padding).
     Ros1,
+    /// Anything else, as the recording names it (an MCAP channel's
+    /// `message_encoding` such as `json` or `protobuf`, or CDR whose schema
+    /// is not a `.msg` text, e.g. `cdr (schema ros2idl)`). Listed, so a
+    /// recording with such topics still opens; decoding one is
+    /// [`RosError::Unsupported`].
+    Other(&'static str),
+}
+
+impl Encoding {
+    /// The `Other` variant for `name`. Names are interned (a recording
+    /// names a handful); past 256 distinct names they collapse to
+    /// `"unknown"` so a hostile file cannot grow the table without bound.
+    pub fn other(name: &str) -> Encoding {
+        use std::sync::{Mutex, OnceLock};
+        static NAMES: OnceLock<Mutex<std::collections::BTreeSet<&'static str>>> = OnceLock::new();
+        let mut names = NAMES
+            .get_or_init(Default::default)
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner);
+        if let Some(n) = names.get(name) {
+            return Encoding::Other(n);
+        }
+        if names.len() >= 256 {
+            return Encoding::Other("unknown");
+        }
+        let leaked: &'static str = Box::leak(name.to_string().into_boxed_str());
+        names.insert(leaked);
+        Encoding::Other(leaked)
+    }
 }
 
 /// One topic as recorded (a ROS 1 connection, an MCAP channel, a ROS 2 topic).
@@ -141,6 +211,44 @@ impl RosError {
         RosError::Unsupported {
             path: path.into(),
             reason: reason.into(),
+        }
+    }
+
+    /// The unit-failure form: file, record (topic and message), reason.
+    pub fn to_failure(&self) -> jobs::UnitFailure {
+        let (path, record, reason) = match self {
+            RosError::Io { path, source } => (path, None, source.to_string()),
+            RosError::Container {
+                path,
+                offset,
+                reason,
+            } => (path, Some(format!("byte {offset}")), reason.clone()),
+            RosError::Definition {
+                path,
+                topic,
+                msgtype,
+                reason,
+            } => (
+                path,
+                Some(format!("topic {topic}")),
+                format!("message definition of {msgtype}: {reason}"),
+            ),
+            RosError::Message {
+                path,
+                topic,
+                index,
+                reason,
+            } => (
+                path,
+                Some(format!("topic {topic}, message {index}")),
+                reason.clone(),
+            ),
+            RosError::Unsupported { path, reason } => (path, None, reason.clone()),
+        };
+        jobs::UnitFailure {
+            file: Some(path.display().to_string()),
+            record,
+            reason,
         }
     }
 }

@@ -226,7 +226,10 @@ mod tests {
                     ]),
                 )]),
             ),
-            ("name".into(), Value::Array(vec![Value::String("j1".into())])),
+            (
+                "name".into(),
+                Value::Array(vec![Value::String("j1".into())]),
+            ),
             ("position".into(), Value::F64s(vec![0.5, -1.0])),
         ])
     }

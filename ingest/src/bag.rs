@@ -1,0 +1,646 @@
+//! Robot recordings (ROS 1 bags, ROS 2 bags, MCAP) as a [`Source`].
+//!
+//! A recording is a set of topics at their own rates, not a table of
+//! frames; the config's topic map says which message fields fill which
+//! unified slots, and every stream is resampled onto one control rate (see
+//! [`crate::resample`]). One recording becomes one episode, or several when a
+//! marker topic or a gap in any mapped stream splits it: a dropped-message
+//! gap is never bridged by interpolation.
+//!
+//! Episode indices are `recording ordinal * 1000 + segment`, so the segments
+//! of one recording stay together and ordinals stay stable when a recording
+//! is split differently under another gap rule.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use serde_json::Value as Json;
+use shards::InputFile;
+
+use crate::config::{BagOptions, Clock, TopicMap, DEFAULT_MAX_GAP};
+use crate::resample::{self, Grid, Stream};
+use crate::ros::decoder::{Decoder, DefinitionSource};
+use crate::ros::{self, RosError, Value};
+use crate::{Episode, EpisodeRef, IngestError, Source, SourceConfig};
+
+/// Segments per recording (the episode index reserves three digits).
+pub const MAX_SEGMENTS: usize = 1000;
+
+/// Recordings found under `root`, relative names in order.
+fn discover(root: &Path) -> Result<Vec<String>, IngestError> {
+    if root.is_file() || root.join("metadata.yaml").is_file() {
+        return Ok(vec![String::new()]);
+    }
+    let rd = std::fs::read_dir(root).map_err(|e| IngestError::io(root, e))?;
+    let mut out = Vec::new();
+    for entry in rd {
+        let entry = entry.map_err(|e| IngestError::io(root, e))?;
+        let p = entry.path();
+        let name = entry.file_name().to_string_lossy().to_string();
+        let is_rec = if p.is_dir() {
+            p.join("metadata.yaml").is_file()
+        } else {
+            matches!(
+                p.extension().and_then(|e| e.to_str()),
+                Some("bag" | "mcap" | "db3")
+            )
+        };
+        if is_rec {
+            out.push(name);
+        }
+    }
+    out.sort();
+    Ok(out)
+}
+
+pub struct BagSource {
+    cfg: SourceConfig,
+    opts: BagOptions,
+    fps: f64,
+    refs: Vec<EpisodeRef>,
+    action_dim: usize,
+    state_dim: usize,
+    definitions: Option<Box<dyn DefinitionSource + Send + Sync>>,
+}
+
+impl BagSource {
+    pub fn open(cfg: &SourceConfig) -> Result<Self, IngestError> {
+        let opts = cfg.bag.clone().unwrap_or_default();
+        let fps = cfg.fps.ok_or_else(|| {
+            IngestError::config(
+                "sources.fps",
+                "recordings have no frame rate: set the control rate to resample onto",
+            )
+        })?;
+        let root = &cfg.path;
+        if !root.exists() {
+            return Err(IngestError::meta(root, "no such file or directory"));
+        }
+        let names = match &opts.files {
+            Some(f) => f.clone(),
+            None => discover(root)?,
+        };
+        if names.is_empty() {
+            return Err(IngestError::meta(
+                root,
+                "no recordings (.bag, .mcap, .db3 or ROS 2 bag directories) found",
+            ));
+        }
+        let topics: Vec<&str> = opts.action.iter().map(|t| t.topic.as_str()).collect();
+        let mut refs = Vec::new();
+        for (i, name) in names.iter().enumerate() {
+            let path = if name.is_empty() {
+                root.clone()
+            } else {
+                root.join(name)
+            };
+            if !path.exists() {
+                return Err(IngestError::meta(
+                    &path,
+                    "recording listed in files does not exist",
+                ));
+            }
+            // Planning weight: the message count of the busiest action
+            // topic where the index states it, else the size in KiB.
+            // A recording that does not open is weighed by its size and
+            // planned anyway: its own unit fails with the error (naming the
+            // file), and the other recordings of the job still land.
+            let frames = match ros::open_bag(&path) {
+                Ok(bag) => bag
+                    .connections()
+                    .iter()
+                    .filter(|c| topics.contains(&c.topic.as_str()))
+                    .filter_map(|c| c.count)
+                    .max()
+                    .unwrap_or_else(|| {
+                        bag.files()
+                            .iter()
+                            .filter_map(|f| std::fs::metadata(f).ok())
+                            .map(|m| m.len() / 1024)
+                            .sum()
+                    }),
+                Err(e) => {
+                    tracing::warn!("{e}; its unit will fail");
+                    std::fs::metadata(&path).map_or(1, |m| (m.len() / 1024).max(1))
+                }
+            };
+            refs.push(EpisodeRef {
+                index: (i * MAX_SEGMENTS) as i64,
+                frames,
+                file: name.clone(),
+            });
+        }
+        if let Some(only) = &cfg.episodes {
+            refs.retain(|r| only.contains(&(r.index / MAX_SEGMENTS as i64)));
+        }
+        if let Some(m) = cfg.max_episodes {
+            refs.truncate(m);
+        }
+        let definitions = match &opts.typestore {
+            None => None,
+            Some(distro) => Some(typestore(distro)?),
+        };
+        Ok(BagSource {
+            action_dim: opts.action.iter().map(TopicMap::width).sum(),
+            state_dim: opts.state.iter().map(TopicMap::width).sum(),
+            cfg: cfg.clone(),
+            opts,
+            fps,
+            refs,
+            definitions,
+        })
+    }
+
+    fn path_of(&self, r: &EpisodeRef) -> PathBuf {
+        if r.file.is_empty() {
+            self.cfg.path.clone()
+        } else {
+            self.cfg.path.join(&r.file)
+        }
+    }
+
+    fn read_recording(
+        &self,
+        r: &EpisodeRef,
+        inputs: &mut Vec<InputFile>,
+        sink: &mut dyn FnMut(Episode) -> Result<(), IngestError>,
+    ) -> Result<(), IngestError> {
+        let path = self.path_of(r);
+        let bag = ros::open_bag(&path)?;
+        for f in bag.files() {
+            let (bytes, xxh3) = shards::fsio::file_xxh3(&f)?;
+            // Named under the source root; a root that is itself one
+            // recording file is named by its file name.
+            let base = if self.cfg.path.is_file() {
+                self.cfg.path.parent().unwrap_or(Path::new(""))
+            } else {
+                self.cfg.path.as_path()
+            };
+            let rel = f.strip_prefix(base).unwrap_or(&f);
+            inputs.push(InputFile {
+                path: format!("{}/{}", self.cfg.name, rel.display()),
+                bytes,
+                xxh3,
+            });
+        }
+        let conns = bag.connections();
+        let by_topic: BTreeMap<&str, &ros::Connection> =
+            conns.iter().map(|c| (c.topic.as_str(), c)).collect();
+        let missing = |topic: &str| {
+            let have: Vec<&str> = by_topic.keys().copied().collect();
+            IngestError::meta(
+                &path,
+                format!(
+                    "topic {topic} is not in the recording (it has: {})",
+                    have.join(", ")
+                ),
+            )
+        };
+        // Streams: action maps, then state maps, each one stream.
+        let maps: Vec<&TopicMap> = self.opts.action.iter().chain(&self.opts.state).collect();
+        let mut wanted: BTreeMap<u32, (Decoder, Vec<usize>)> = BTreeMap::new();
+        let defs = self
+            .definitions
+            .as_deref()
+            .map(|d| d as &dyn DefinitionSource);
+        let add = |topic: &str,
+                   stream: Option<usize>,
+                   wanted: &mut BTreeMap<u32, (Decoder, Vec<usize>)>|
+         -> Result<u32, IngestError> {
+            let c = by_topic.get(topic).ok_or_else(|| missing(topic))?;
+            if let std::collections::btree_map::Entry::Vacant(e) = wanted.entry(c.id) {
+                e.insert((Decoder::new(c, &path, defs)?, Vec::new()));
+            }
+            if let (Some(s), Some(w)) = (stream, wanted.get_mut(&c.id)) {
+                w.1.push(s);
+            }
+            Ok(c.id)
+        };
+        for (j, m) in maps.iter().enumerate() {
+            add(&m.topic, Some(j), &mut wanted)?;
+        }
+        let split_conn = match &self.opts.split_topic {
+            Some(t) => Some(add(t, None, &mut wanted)?),
+            None => None,
+        };
+        let text_conn = match &self.opts.instruction_topic {
+            Some(t) => Some(add(t, None, &mut wanted)?),
+            None => None,
+        };
+        let topic_of = |id: u32| {
+            conns
+                .iter()
+                .find(|c| c.id == id)
+                .map(|c| c.topic.clone())
+                .unwrap_or_default()
+        };
+
+        let mut streams: Vec<Stream> = maps
+            .iter()
+            .map(|m| Stream {
+                times: Vec::new(),
+                values: Vec::new(),
+                dim: m.width(),
+                interp: m.interp,
+            })
+            .collect();
+        let mut name_cache: Vec<Option<(Vec<String>, Vec<usize>)>> = vec![None; maps.len()];
+        let mut splits = Vec::new();
+        let mut texts: Vec<(f64, String)> = Vec::new();
+        let ids: Vec<u32> = wanted.keys().copied().collect();
+        for msg in bag.messages(&ids)? {
+            let msg = msg?;
+            let Some((decoder, targets)) = wanted.get(&msg.conn) else {
+                continue;
+            };
+            let value = decoder.decode(&msg)?;
+            let bad = |reason: String| RosError::Message {
+                path: path.clone(),
+                topic: topic_of(msg.conn),
+                index: msg.index,
+                reason,
+            };
+            // Under the header clock, mapped streams must carry a stamp;
+            // markers and instruction strings (std_msgs/String has no
+            // header) fall back to the log time.
+            let log_t = msg.log_time as f64 * 1e-9;
+            let stamp = value
+                .path("header.stamp")
+                .and_then(Value::as_stamp_ns)
+                .map(|ns| ns as f64 * 1e-9);
+            let t = match (self.opts.clock, stamp) {
+                (Clock::LogTime, _) => log_t,
+                (Clock::Header, Some(s)) => s,
+                (Clock::Header, None) if targets.is_empty() => log_t,
+                (Clock::Header, None) => {
+                    return Err(
+                        bad("clock = \"header\" but the message has no header.stamp".into()).into(),
+                    )
+                }
+            };
+            if Some(msg.conn) == split_conn {
+                splits.push(t);
+            }
+            if Some(msg.conn) == text_conn {
+                let s = value
+                    .field("data")
+                    .and_then(Value::as_str)
+                    .ok_or_else(|| bad("instruction topic message has no string `data`".into()))?;
+                texts.push((t, s.to_string()));
+            }
+            for &j in targets {
+                let s = &mut streams[j];
+                extract(maps[j], &value, &mut name_cache[j], &mut s.values).map_err(bad)?;
+                s.times.push(t);
+            }
+        }
+        for (j, s) in streams.iter_mut().enumerate() {
+            if s.is_empty() {
+                return Err(IngestError::Episode {
+                    path: path.clone(),
+                    episode: r.index,
+                    frame: None,
+                    reason: format!("topic {} has no messages", maps[j].topic),
+                });
+            }
+            let (dup, ooo) = resample::sort_samples(&mut s.times, &mut s.values, s.dim);
+            if dup + ooo > 0 {
+                tracing::warn!(
+                    "{}: topic {}: {ooo} messages out of time order (sorted), {dup} with a \
+                     repeated time (the later kept)",
+                    path.display(),
+                    maps[j].topic
+                );
+            }
+        }
+        texts.sort_by(|a, b| a.0.total_cmp(&b.0));
+        let grid = Grid {
+            fps: self.fps,
+            max_gap: self.opts.max_gap.unwrap_or(DEFAULT_MAX_GAP),
+        };
+        let segments = resample::resample(&streams, grid, &splits);
+        if segments.len() > MAX_SEGMENTS {
+            return Err(IngestError::Episode {
+                path: path.clone(),
+                episode: r.index,
+                frame: None,
+                reason: format!(
+                    "split into {} segments (more than {MAX_SEGMENTS}): check max_gap and \
+                     split_topic",
+                    segments.len()
+                ),
+            });
+        }
+        let fixed_text = match (&self.cfg.instruction, &self.opts.instruction_metadata) {
+            (Some(t), _) => Some(t.clone()),
+            (None, Some(key)) => Some(bag.metadata().get(key).cloned().ok_or_else(|| {
+                IngestError::meta(&path, format!("recording metadata has no key {key:?}"))
+            })?),
+            (None, None) if texts.is_empty() => {
+                return Err(IngestError::meta(
+                    &path,
+                    "no instruction: set sources.instruction, bag.instruction_metadata or \
+                     bag.instruction_topic (with messages)",
+                ))
+            }
+            (None, None) => None,
+        };
+        let n_action = self.opts.action.len();
+        let min_frames = self.opts.min_frames.unwrap_or(1);
+        for (k, seg) in segments.into_iter().enumerate() {
+            let n = seg.times.len();
+            if n < min_frames {
+                continue;
+            }
+            let t0 = seg.times[0];
+            let mut action = Vec::with_capacity(n * self.action_dim);
+            let mut state = Vec::with_capacity(n * self.state_dim);
+            for f in 0..n {
+                for (j, vals) in seg.values.iter().enumerate() {
+                    let d = streams[j].dim;
+                    let row = vals[f * d..(f + 1) * d].iter().map(|&v| v as f32);
+                    if j < n_action {
+                        action.extend(row);
+                    } else {
+                        state.extend(row);
+                    }
+                }
+            }
+            let (instructions, frame_instruction) = match &fixed_text {
+                Some(t) => (vec![t.clone()], vec![0; n]),
+                None => per_frame_text(&texts, &seg.times),
+            };
+            let ep = Episode {
+                index: r.index + k as i64,
+                file: path.clone(),
+                timestamps: seg.times.iter().map(|t| t - t0).collect(),
+                action,
+                action_dim: self.action_dim,
+                state,
+                state_dim: self.state_dim,
+                instructions,
+                frame_instruction,
+                segments: Vec::new(),
+                videos: Vec::new(),
+            };
+            ep.validate()?;
+            sink(ep)?;
+        }
+        Ok(())
+    }
+}
+
+/// The distinct texts and, per step, the latest one at or before it (the
+/// first one for steps before any arrived).
+fn per_frame_text(texts: &[(f64, String)], times: &[f64]) -> (Vec<String>, Vec<u32>) {
+    let mut distinct: Vec<String> = Vec::new();
+    let mut ids = Vec::with_capacity(times.len());
+    let mut i = 0;
+    for &t in times {
+        while i + 1 < texts.len() && texts[i + 1].0 <= t {
+            i += 1;
+        }
+        let s = &texts[i].1;
+        let id = match distinct.iter().position(|d| d == s) {
+            Some(p) => p,
+            None => {
+                distinct.push(s.clone());
+                distinct.len() - 1
+            }
+        };
+        ids.push(id as u32);
+    }
+    (distinct, ids)
+}
+
+/// Append the values `m` takes from one message.
+fn extract(
+    m: &TopicMap,
+    msg: &Value,
+    names_cache: &mut Option<(Vec<String>, Vec<usize>)>,
+    out: &mut Vec<f64>,
+) -> Result<(), String> {
+    if let Some(fields) = &m.fields {
+        for f in fields {
+            let v = msg
+                .path(f)
+                .ok_or_else(|| format!("no field `{f}`"))?
+                .as_f64()
+                .ok_or_else(|| format!("field `{f}` is not a number"))?;
+            out.push(v);
+        }
+        return Ok(());
+    }
+    let field = m.field.as_deref().unwrap_or_default();
+    let arr = msg
+        .path(field)
+        .ok_or_else(|| format!("no field `{field}`"))?
+        .to_f64_vec()
+        .ok_or_else(|| format!("field `{field}` is not numeric"))?;
+    let pick = |i: usize, what: &dyn Fn() -> String| -> Result<f64, String> {
+        arr.get(i).copied().ok_or_else(|| {
+            format!(
+                "`{field}` has {} values, {} needs index {i}",
+                arr.len(),
+                what()
+            )
+        })
+    };
+    if let Some(names) = &m.names {
+        let nf = m.names_field.as_deref().unwrap_or("name");
+        let have = msg
+            .path(nf)
+            .and_then(Value::to_strings)
+            .ok_or_else(|| format!("no string array `{nf}` to look joint names up in"))?;
+        let cached = names_cache.as_ref().is_some_and(|(h, _)| {
+            h.len() == have.len() && h.iter().zip(&have).all(|(a, b)| a == b)
+        });
+        if !cached {
+            let mut idx = Vec::with_capacity(names.len());
+            for n in names {
+                let p = have
+                    .iter()
+                    .position(|h| h == n)
+                    .ok_or_else(|| format!("joint {n:?} is not in `{nf}` ({})", have.join(", ")))?;
+                idx.push(p);
+            }
+            *names_cache = Some((have.iter().map(|s| s.to_string()).collect(), idx));
+        }
+        let idx = &names_cache
+            .as_ref()
+            .map(|c| c.1.clone())
+            .unwrap_or_default();
+        for (k, &i) in idx.iter().enumerate() {
+            out.push(pick(i, &|| format!("joint {:?}", names[k]))?);
+        }
+        return Ok(());
+    }
+    if let Some(ix) = &m.indices {
+        for &i in ix {
+            out.push(pick(i, &|| "the index map".to_string())?);
+        }
+        return Ok(());
+    }
+    let width = m.width();
+    if arr.len() != width {
+        return Err(format!(
+            "`{field}` has {} values, {width} slots are mapped (select with names or indices)",
+            arr.len()
+        ));
+    }
+    out.extend_from_slice(&arr);
+    Ok(())
+}
+
+#[cfg(feature = "python")]
+fn typestore(distro: &str) -> Result<Box<dyn DefinitionSource + Send + Sync>, IngestError> {
+    Ok(Box::new(crate::ros::python::RosbagsTypestore::new(distro)?))
+}
+
+#[cfg(not(feature = "python"))]
+fn typestore(distro: &str) -> Result<Box<dyn DefinitionSource + Send + Sync>, IngestError> {
+    Err(IngestError::config(
+        "sources.bag.typestore",
+        format!(
+            "typestore {distro:?} needs the rosbags typestores, which this build leaves out \
+             (build with the `python` feature)"
+        ),
+    ))
+}
+
+impl Source for BagSource {
+    fn name(&self) -> &str {
+        &self.cfg.name
+    }
+    fn embodiment(&self) -> &str {
+        &self.cfg.embodiment
+    }
+    fn fps(&self) -> f64 {
+        self.fps
+    }
+    fn action_dim(&self) -> usize {
+        self.action_dim
+    }
+    fn state_dim(&self) -> usize {
+        self.state_dim
+    }
+    fn describe(&self) -> Json {
+        serde_json::json!({
+            "name": self.cfg.name,
+            "type": "bag",
+            "embodiment": self.cfg.embodiment,
+            "fps": self.fps,
+            "clock": self.opts.clock,
+            "resample": {
+                "rate_hz": self.fps,
+                "grid": "t0 + k / rate, t0 = latest first message of any mapped topic",
+                "interpolation": self.opts.action.iter().chain(&self.opts.state)
+                    .map(|m| serde_json::json!({"topic": m.topic, "interp": m.interp}))
+                    .collect::<Vec<_>>(),
+                "split": {
+                    "max_gap_s": self.opts.max_gap.unwrap_or(DEFAULT_MAX_GAP),
+                    "split_topic": self.opts.split_topic,
+                    "min_frames": self.opts.min_frames.unwrap_or(1),
+                    "episode_index": "recording ordinal * 1000 + segment",
+                },
+            },
+            "action": self.opts.action,
+            "state": self.opts.state,
+            "action_slots": self.cfg.slots.action,
+            "state_slots": self.cfg.slots.state.as_ref().unwrap_or(&self.cfg.slots.action),
+            "typestore": self.opts.typestore,
+            "recordings": self.refs.iter().map(|r| &r.file).collect::<Vec<_>>(),
+        })
+    }
+    fn meta_inputs(&self) -> Result<Vec<InputFile>, IngestError> {
+        Ok(Vec::new())
+    }
+    fn episodes(&self) -> &[EpisodeRef] {
+        &self.refs
+    }
+    fn read(
+        &self,
+        episodes: &[EpisodeRef],
+        inputs: &mut Vec<InputFile>,
+        sink: &mut dyn FnMut(Episode) -> Result<(), IngestError>,
+    ) -> Result<(), IngestError> {
+        for r in episodes {
+            self.read_recording(r, inputs, sink)?;
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn joint_state(names: &[&str], pos: &[f64]) -> Value {
+        Value::Struct(vec![
+            (
+                "name".into(),
+                Value::Array(names.iter().map(|n| Value::String(n.to_string())).collect()),
+            ),
+            ("position".into(), Value::F64s(pos.to_vec())),
+        ])
+    }
+
+    fn map(toml_text: &str) -> TopicMap {
+        toml::from_str(toml_text).unwrap()
+    }
+
+    #[test]
+    fn joints_are_taken_by_name_whatever_their_order() {
+        let m = map(r#"topic = "/j"
+               field = "position"
+               names = ["b", "a"]
+               slots = ["right_arm.0-1"]"#);
+        m.validate("t").unwrap();
+        let mut cache = None;
+        let mut out = Vec::new();
+        extract(
+            &m,
+            &joint_state(&["a", "b", "c"], &[1.0, 2.0, 3.0]),
+            &mut cache,
+            &mut out,
+        )
+        .unwrap();
+        extract(
+            &m,
+            &joint_state(&["c", "b", "a"], &[3.0, 2.0, 1.0]),
+            &mut cache,
+            &mut out,
+        )
+        .unwrap();
+        assert_eq!(out, [2.0, 1.0, 2.0, 1.0]);
+        let e = extract(&m, &joint_state(&["a"], &[1.0]), &mut cache, &mut out).unwrap_err();
+        assert!(e.contains("joint \"b\" is not in `name`"), "{e}");
+    }
+
+    #[test]
+    fn widths_must_match_the_slots() {
+        let m = map(r#"topic = "/j"
+               field = "position"
+               slots = ["right_arm.0-2"]"#);
+        let mut out = Vec::new();
+        let e = extract(&m, &joint_state(&["a"], &[1.0, 2.0]), &mut None, &mut out).unwrap_err();
+        assert!(e.contains("has 2 values, 3 slots"), "{e}");
+        let bad = map(r#"topic = "/p"
+               fields = ["pose.orientation.x", "pose.orientation.y"]
+               slots = ["right_ee_quat.0-1"]
+               interp = "quat""#);
+        let e = bad
+            .validate("sources[0].bag.action[0]")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("whole x, y, z, w quaternions"), "{e}");
+    }
+
+    #[test]
+    fn latest_text_per_step() {
+        let texts = vec![(1.0, "pick".to_string()), (2.0, "place".to_string())];
+        let (d, ids) = per_frame_text(&texts, &[0.5, 1.0, 1.5, 2.0, 3.0]);
+        assert_eq!(d, ["pick", "place"]);
+        assert_eq!(ids, [0, 0, 0, 1, 1]);
+    }
+}

@@ -1,0 +1,408 @@
+//! Stage configs: which sources feed a training stage, in what proportion,
+//! for how long. Written by people, so every check names the field and says
+//! what to change; relative paths are resolved against the config's folder
+//! so a config works from any working directory.
+
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+use crate::MixError;
+
+/// A whole mix config: shared source definitions plus one or more stages.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct MixConfig {
+    /// Output dataset (kind `mixed_samples`); `--out` overrides it.
+    #[serde(default)]
+    pub out: Option<PathBuf>,
+    #[serde(default)]
+    pub seed: u64,
+    /// Samples per global batch (all ranks together).
+    pub global_batch: u64,
+    /// Steps per job unit when writing the stream.
+    #[serde(default = "default_steps_per_unit")]
+    pub steps_per_unit: u64,
+    #[serde(default)]
+    pub tokens: TokenConfig,
+    #[serde(default)]
+    pub shards: shards::ShardLimits,
+    pub sources: Vec<SourceDef>,
+    pub stage: Vec<StageConfig>,
+}
+
+fn default_steps_per_unit() -> u64 {
+    256
+}
+
+/// How action codes become VLM token ids, and how sample lengths are
+/// estimated for token-based weighting.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TokenConfig {
+    /// First VLM token id reserved for action codes (code c -> offset + c).
+    pub action_offset: u64,
+    /// Number of reserved ids; a code vocabulary larger than this is refused.
+    pub action_count: u64,
+    /// Also render the action as text tokens `<act_N>` in the assistant turn.
+    pub render_text: bool,
+    /// Estimated tokens per image or video frame.
+    pub image_tokens: u64,
+    /// Estimated characters per text token: tokens = ceil(chars / this).
+    pub chars_per_token: u64,
+}
+
+impl Default for TokenConfig {
+    fn default() -> Self {
+        TokenConfig {
+            // Qwen2.5-VL: 151643 base tokens + 22 special tokens.
+            action_offset: 151_665,
+            action_count: 8192,
+            render_text: true,
+            image_tokens: 256,
+            chars_per_token: 4,
+        }
+    }
+}
+
+/// A named shard dataset (`action_codes` or `vqa`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SourceDef {
+    pub id: String,
+    pub path: PathBuf,
+}
+
+/// Whether weights share out samples or tokens.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum WeightBy {
+    #[default]
+    Samples,
+    Tokens,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct StageConfig {
+    /// Stage number (`pipeline mix --stage N`).
+    pub id: u32,
+    #[serde(default)]
+    pub name: String,
+    /// Stage length; when absent it is derived from the epoch rules.
+    #[serde(default)]
+    pub steps: Option<u64>,
+    #[serde(default)]
+    pub weight_by: WeightBy,
+    /// Seed of this stage (defaults to the top-level seed).
+    #[serde(default)]
+    pub seed: Option<u64>,
+    pub sources: Vec<StageSource>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct StageSource {
+    /// A `[[sources]]` id.
+    pub source: String,
+    /// Share of the samples not fixed by an epoch rule.
+    #[serde(default)]
+    pub weight: Option<f64>,
+    /// Every sample of the source appears this many times in the stage.
+    #[serde(default)]
+    pub repeat: Option<u64>,
+    /// This many samples of the source appear in the stage.
+    #[serde(default)]
+    pub choose: Option<u64>,
+    /// This fraction of the stage's samples comes from the source.
+    #[serde(default)]
+    pub proportion: Option<f64>,
+    /// Piecewise-linear weight over steps: `[[step, weight], ...]`, steps
+    /// increasing; constant before the first and after the last point.
+    #[serde(default)]
+    pub schedule: Option<Vec<(u64, f64)>>,
+}
+
+/// The rule that fixes how much of a source a stage takes.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Rule {
+    Weight(f64),
+    Scheduled,
+    Repeat(u64),
+    Choose(u64),
+    Proportion(f64),
+}
+
+impl StageSource {
+    pub fn rule(&self, field: &str) -> Result<Rule, MixError> {
+        let set = [
+            self.weight.is_some() || self.schedule.is_some(),
+            self.repeat.is_some(),
+            self.choose.is_some(),
+            self.proportion.is_some(),
+        ];
+        if set.iter().filter(|x| **x).count() != 1 {
+            return Err(MixError::config(
+                field,
+                "set exactly one of `weight` (optionally with `schedule`), `repeat`, `choose`, `proportion`",
+            ));
+        }
+        if let Some(s) = &self.schedule {
+            if s.is_empty() {
+                return Err(MixError::config(
+                    format!("{field}.schedule"),
+                    "needs at least one [step, weight] point",
+                ));
+            }
+            for (k, w) in s.iter().enumerate() {
+                if !(w.1.is_finite() && w.1 >= 0.0) {
+                    return Err(MixError::config(
+                        format!("{field}.schedule[{k}]"),
+                        format!("weight {} must be finite and >= 0", w.1),
+                    ));
+                }
+                if k > 0 && s[k - 1].0 >= w.0 {
+                    return Err(MixError::config(
+                        format!("{field}.schedule[{k}]"),
+                        "steps must increase",
+                    ));
+                }
+            }
+            if self.weight.is_some() {
+                return Err(MixError::config(
+                    field,
+                    "`schedule` replaces `weight`: set one of them",
+                ));
+            }
+            return Ok(Rule::Scheduled);
+        }
+        if let Some(w) = self.weight {
+            if !(w.is_finite() && w >= 0.0) {
+                return Err(MixError::config(
+                    format!("{field}.weight"),
+                    format!("{w} must be finite and >= 0"),
+                ));
+            }
+            return Ok(Rule::Weight(w));
+        }
+        if let Some(k) = self.repeat {
+            if k == 0 {
+                return Err(MixError::config(
+                    format!("{field}.repeat"),
+                    "must be >= 1 (drop the source to leave it out)",
+                ));
+            }
+            return Ok(Rule::Repeat(k));
+        }
+        if let Some(n) = self.choose {
+            if n == 0 {
+                return Err(MixError::config(
+                    format!("{field}.choose"),
+                    "must be >= 1 (drop the source to leave it out)",
+                ));
+            }
+            return Ok(Rule::Choose(n));
+        }
+        let p = self.proportion.expect("one rule is set");
+        if !(p.is_finite() && p > 0.0 && p <= 1.0) {
+            return Err(MixError::config(
+                format!("{field}.proportion"),
+                format!("{p} must be in (0, 1]"),
+            ));
+        }
+        Ok(Rule::Proportion(p))
+    }
+
+    /// Weight at `step` (weight rules only).
+    pub fn weight_at(&self, step: u64) -> f64 {
+        if let Some(s) = &self.schedule {
+            if step <= s[0].0 {
+                return s[0].1;
+            }
+            for w in s.windows(2) {
+                let ((s0, w0), (s1, w1)) = (w[0], w[1]);
+                if step <= s1 {
+                    let t = (step - s0) as f64 / (s1 - s0) as f64;
+                    return w0 + (w1 - w0) * t;
+                }
+            }
+            return s[s.len() - 1].1;
+        }
+        self.weight.unwrap_or(0.0)
+    }
+}
+
+impl MixConfig {
+    /// Parse TOML; relative paths are resolved against `base`.
+    pub fn from_toml(text: &str, origin: &Path, base: &Path) -> Result<Self, MixError> {
+        let mut cfg: MixConfig = toml::from_str(text).map_err(|e| MixError::ConfigFile {
+            path: origin.to_path_buf(),
+            reason: e.to_string(),
+        })?;
+        let fix = |p: &mut PathBuf| {
+            if p.is_relative() {
+                *p = base.join(&*p);
+            }
+        };
+        if let Some(o) = cfg.out.as_mut() {
+            fix(o);
+        }
+        for s in &mut cfg.sources {
+            fix(&mut s.path);
+        }
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
+    pub fn load(path: &Path) -> Result<Self, MixError> {
+        let text = std::fs::read_to_string(path).map_err(|e| MixError::Io {
+            path: path.to_path_buf(),
+            source: e,
+        })?;
+        let base = path.parent().unwrap_or(Path::new("."));
+        Self::from_toml(&text, path, base)
+    }
+
+    pub fn validate(&self) -> Result<(), MixError> {
+        if self.global_batch == 0 {
+            return Err(MixError::config("global_batch", "must be >= 1"));
+        }
+        if self.steps_per_unit == 0 {
+            return Err(MixError::config("steps_per_unit", "must be >= 1"));
+        }
+        if self.tokens.chars_per_token == 0 {
+            return Err(MixError::config("tokens.chars_per_token", "must be >= 1"));
+        }
+        if self.tokens.action_count == 0 {
+            return Err(MixError::config("tokens.action_count", "must be >= 1"));
+        }
+        self.shards
+            .validate()
+            .map_err(|r| MixError::config("shards", r))?;
+        let mut ids = std::collections::BTreeSet::new();
+        for (k, s) in self.sources.iter().enumerate() {
+            if s.id.is_empty()
+                || !s
+                    .id
+                    .chars()
+                    .all(|c| c.is_ascii_alphanumeric() || "_-.".contains(c))
+            {
+                return Err(MixError::config(
+                    format!("sources[{k}].id"),
+                    format!(
+                        "{:?} must be non-empty ASCII letters, digits, `_`, `-` or `.`",
+                        s.id
+                    ),
+                ));
+            }
+            if !ids.insert(s.id.as_str()) {
+                return Err(MixError::config(
+                    format!("sources[{k}].id"),
+                    format!("{:?} is defined twice", s.id),
+                ));
+            }
+        }
+        if self.stage.is_empty() {
+            return Err(MixError::config("stage", "define at least one [[stage]]"));
+        }
+        let mut stages = std::collections::BTreeSet::new();
+        for (k, st) in self.stage.iter().enumerate() {
+            let f = format!("stage[{k}] (id {})", st.id);
+            if !stages.insert(st.id) {
+                return Err(MixError::config(f, "stage id defined twice"));
+            }
+            if st.sources.is_empty() {
+                return Err(MixError::config(
+                    format!("{f}.sources"),
+                    "a stage needs at least one source",
+                ));
+            }
+            if st.steps == Some(0) {
+                return Err(MixError::config(format!("{f}.steps"), "must be >= 1"));
+            }
+            let mut used = std::collections::BTreeSet::new();
+            for (j, src) in st.sources.iter().enumerate() {
+                let sf = format!("{f}.sources[{j}]");
+                if !ids.contains(src.source.as_str()) {
+                    return Err(MixError::config(
+                        format!("{sf}.source"),
+                        format!(
+                            "{:?} is not a [[sources]] id (defined: {})",
+                            src.source,
+                            ids.iter().cloned().collect::<Vec<_>>().join(", ")
+                        ),
+                    ));
+                }
+                if !used.insert(src.source.as_str()) {
+                    return Err(MixError::config(
+                        sf,
+                        format!("source {:?} listed twice", src.source),
+                    ));
+                }
+                src.rule(&sf)?;
+            }
+        }
+        Ok(())
+    }
+
+    pub fn stage(&self, id: u32) -> Result<&StageConfig, MixError> {
+        self.stage.iter().find(|s| s.id == id).ok_or_else(|| {
+            MixError::config(
+                "stage",
+                format!(
+                    "no [[stage]] with id {id} (defined: {})",
+                    self.stage
+                        .iter()
+                        .map(|s| s.id.to_string())
+                        .collect::<Vec<_>>()
+                        .join(", ")
+                ),
+            )
+        })
+    }
+
+    pub fn source_def(&self, id: &str) -> &SourceDef {
+        self.sources.iter().find(|s| s.id == id).expect("validated")
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn shipped_mix_configs_parse_and_validate() {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs");
+        let mut n = 0;
+        for e in std::fs::read_dir(&dir).unwrap() {
+            let p = e.unwrap().path();
+            let name = p.file_name().unwrap().to_string_lossy().to_string();
+            if name.starts_with("mix-") && name.ends_with(".toml") {
+                let c = MixConfig::load(&p).unwrap_or_else(|e| panic!("{name}: {e}"));
+                assert!(c.stage(2).is_ok() && c.stage(3).is_ok(), "{name}");
+                n += 1;
+            }
+        }
+        assert_eq!(n, 6, "mix-paper.toml + 5 ablation rows");
+    }
+
+    #[test]
+    fn errors_name_the_field() {
+        let base = "global_batch = 4\n[[sources]]\nid = \"a\"\npath = \"a\"\n";
+        let load =
+            |s: &str| MixConfig::from_toml(&format!("{base}{s}"), Path::new("t"), Path::new("."));
+        let e = load("[[stage]]\nid = 1\n[[stage.sources]]\nsource = \"a\"\nweight = -1\n")
+            .unwrap_err();
+        assert!(e.to_string().contains("weight"), "{e}");
+        let e = load("[[stage]]\nid = 1\n[[stage.sources]]\nsource = \"a\"\nschedule = [[5, 1.0], [5, 2.0]]\n").unwrap_err();
+        assert!(e.to_string().contains("steps must increase"), "{e}");
+        let e = load("[[stage]]\nid = 1\nsources = []\n").unwrap_err();
+        assert!(e.to_string().contains("at least one source"), "{e}");
+        let e = load("[[stage]]\nid = 1\n[[stage.sources]]\nsource = \"a\"\nproportion = 1.5\n")
+            .unwrap_err();
+        assert!(e.to_string().contains("(0, 1]"), "{e}");
+        let e = load("bogus = 1\n").unwrap_err();
+        assert!(e.to_string().contains("bogus"), "{e}");
+    }
+}

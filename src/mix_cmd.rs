@@ -1,0 +1,181 @@
+//! `pipeline mix`, `pipeline mix-cursor` and `pipeline make-embodied-vqa`.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use anyhow::{bail, Result};
+use clap::Args;
+
+#[derive(Args)]
+pub struct MixArgs {
+    /// Stage id (a `[[stage]]` of the config).
+    #[arg(long)]
+    stage: u32,
+    /// Mix config (TOML); see configs/mix-paper.toml.
+    #[arg(long)]
+    config: PathBuf,
+    /// Output dataset directory (overrides `out` in the config).
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// Write only the ordering (step, slot, source, source_row, epoch).
+    #[arg(long)]
+    plan_only: bool,
+    /// Resume from a cursor file: write the stream from its step on.
+    #[arg(long)]
+    cursor: Option<PathBuf>,
+    #[command(flatten)]
+    run: crate::RunArgs,
+}
+
+#[derive(Args)]
+pub struct CursorArgs {
+    #[arg(long)]
+    stage: u32,
+    #[arg(long)]
+    config: PathBuf,
+    /// The next step to train on.
+    #[arg(long)]
+    step: u64,
+}
+
+#[derive(Args)]
+pub struct EmbodiedArgs {
+    /// Action-chunk dataset whose task / sub-task text and frames are used.
+    #[arg(long)]
+    chunks: PathBuf,
+    /// Output vqa dataset.
+    #[arg(long)]
+    out: PathBuf,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Chunks per episode each template asks about.
+    #[arg(long, default_value_t = 2)]
+    per_episode: u64,
+    /// `source` tag of the records.
+    #[arg(long, default_value = "embodied_templates")]
+    source: String,
+    /// Root of the referenced videos (records then carry their size and xxh3).
+    #[arg(long)]
+    video_root: Option<PathBuf>,
+}
+
+fn open(config: &std::path::Path, stage: u32) -> Result<(mixer::MixConfig, mixer::Mixer)> {
+    let cfg = mixer::MixConfig::load(config)?;
+    let m = mixer::Mixer::open(&cfg, stage)?;
+    Ok((cfg, m))
+}
+
+pub fn cmd_mix(a: &MixArgs) -> Result<ExitCode> {
+    let (cfg, mx) = open(&a.config, a.stage)?;
+    let out = match (&a.out, &cfg.out) {
+        (Some(o), _) | (None, Some(o)) => o.clone(),
+        (None, None) => bail!(
+            "no output directory: pass --out or set `out` in {}",
+            a.config.display()
+        ),
+    };
+    let start_step = match &a.cursor {
+        Some(p) => {
+            let c = mixer::Cursor::load(p)?;
+            mx.resume_step(&c, &p.display().to_string())?
+        }
+        None => 0,
+    };
+    let (exec, opts) = crate::run_options(&a.run)?;
+    let r = mixer::write_stream(
+        &mx,
+        &out,
+        mixer::WriteOptions {
+            plan_only: a.plan_only,
+            start_step,
+            steps_per_unit: cfg.steps_per_unit,
+            shards: cfg.shards.clone(),
+        },
+        &exec,
+        &opts,
+    )?;
+    crate::print_report(&r);
+    if r.committed {
+        println!(
+            "stage {}: {} steps x {} = {} samples from step {start_step}, stream hash {}",
+            mx.stage(),
+            mx.steps(),
+            mx.global_batch(),
+            mx.len(),
+            mx.config_hash()
+        );
+        println!(
+            "  {:<16} {:>10} {:>9} {:>9} {:>5} {:>5} {:>9} {:>8}",
+            "source", "rows", "fraction", "expected", "min", "max", "total", "epochs"
+        );
+        for (q, p) in mx.quota_summary().iter().zip(mx.plans()) {
+            let f = |k: &str| q[k].as_f64().unwrap_or(0.0);
+            println!(
+                "  {:<16} {:>10} {:>9.4} {:>9.3} {:>5} {:>5} {:>9} {:>8.3}",
+                p.id,
+                mx.sources()
+                    .iter()
+                    .find(|s| s.id == p.id)
+                    .map(|s| s.len())
+                    .unwrap_or(0),
+                p.fraction,
+                f("expected_per_batch"),
+                f("min_per_batch"),
+                f("max_per_batch"),
+                f("total"),
+                f("epochs")
+            );
+        }
+        let show = mx.steps().min(4);
+        for s in 0..show {
+            let c = mx.batch_counts(s);
+            let parts: Vec<String> = mx
+                .plans()
+                .iter()
+                .zip(&c)
+                .map(|(p, n)| format!("{}={n}", p.id))
+                .collect();
+            println!("  step {s}: {}", parts.join(" "));
+        }
+        println!("  manifest: {}", out.join(shards::MANIFEST_FILE).display());
+    }
+    Ok(crate::exit_for(std::iter::once(&r)))
+}
+
+pub fn cmd_mix_cursor(a: &CursorArgs) -> Result<ExitCode> {
+    let (_, mx) = open(&a.config, a.stage)?;
+    if a.step > mx.steps() {
+        bail!("step {} is past the stage's {} steps", a.step, mx.steps());
+    }
+    println!("{}", serde_json::to_string_pretty(&mx.cursor(a.step))?);
+    Ok(ExitCode::SUCCESS)
+}
+
+pub fn cmd_make_embodied_vqa(a: &EmbodiedArgs) -> Result<ExitCode> {
+    let r = mixer::make_embodied_vqa(
+        &a.chunks,
+        &a.out,
+        &mixer::EmbodiedOptions {
+            seed: a.seed,
+            per_episode: a.per_episode,
+            source_tag: a.source.clone(),
+            video_root: a.video_root.clone(),
+            ..Default::default()
+        },
+    )?;
+    println!(
+        "embodied vqa: {} records from {} episodes ({})",
+        r.records,
+        r.episodes,
+        r.by_template
+            .iter()
+            .map(|(k, v)| format!("{k}: {v}"))
+            .collect::<Vec<_>>()
+            .join(", ")
+    );
+    println!(
+        "  manifest: {}",
+        a.out.join(shards::MANIFEST_FILE).display()
+    );
+    Ok(ExitCode::SUCCESS)
+}

@@ -1,0 +1,310 @@
+//! Crash-resume fault injection over every job kind.
+//!
+//! Each job is first run uninterrupted (the reference), then crashed many
+//! times and resumed: at named crash points inside shard writes, marker and
+//! manifest publishes and checkpoint renames (`PIPELINE_CRASH_AT`, see
+//! `shards::crash`), and by SIGKILL at seeded random moments. After each
+//! resume the outputs must equal the reference byte for byte, and no
+//! `.tmp` file may be left anywhere under the output. A size limit on
+//! written files (RLIMIT_FSIZE, the "disk is full" case) must fail units
+//! cleanly, and the job must complete once the limit is lifted.
+//!
+//! `PIPELINE_CRASH_CASES` sets the crashes per job kind (default 4 crash
+//! points + 2 kills; the benchmark script runs 20 + 20).
+
+mod common;
+
+use std::collections::BTreeMap;
+use std::os::unix::process::CommandExt;
+use std::path::{Path, PathBuf};
+use std::process::{Output, Stdio};
+use std::time::{Duration, Instant};
+
+use common::*;
+
+fn cases() -> (usize, usize) {
+    match std::env::var("PIPELINE_CRASH_CASES")
+        .ok()
+        .and_then(|v| v.parse().ok())
+    {
+        Some(n) => (n, n),
+        None => (4, 2),
+    }
+}
+
+/// A small deterministic generator for choosing crash points and kill times.
+struct Rng(u64);
+impl Rng {
+    fn next(&mut self) -> u64 {
+        self.0 ^= self.0 << 13;
+        self.0 ^= self.0 >> 7;
+        self.0 ^= self.0 << 17;
+        self.0
+    }
+    fn below(&mut self, n: u64) -> u64 {
+        self.next() % n.max(1)
+    }
+}
+
+fn tmp_files(dir: &Path) -> Vec<PathBuf> {
+    let mut out = Vec::new();
+    let Ok(rd) = std::fs::read_dir(dir) else {
+        return out;
+    };
+    for e in rd.flatten() {
+        let p = e.path();
+        if p.file_name()
+            .is_some_and(|n| n.to_string_lossy().ends_with(".tmp"))
+        {
+            out.push(p.clone());
+        }
+        if p.is_dir() {
+            out.extend(tmp_files(&p));
+        }
+    }
+    out
+}
+
+/// How many times each crash point is reached by a full run of `args`.
+fn trace(args: &[String], out: &Path) -> BTreeMap<String, u64> {
+    let _ = std::fs::remove_dir_all(out);
+    let o = pipeline()
+        .args(args)
+        .env("PIPELINE_CRASH_TRACE", "1")
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "trace run failed: {}", text(&o));
+    let mut hits = BTreeMap::new();
+    for line in String::from_utf8_lossy(&o.stderr).lines() {
+        if let Some(rest) = line.strip_prefix("crash-point ") {
+            let name = rest.split(' ').next().unwrap().to_string();
+            *hits.entry(name).or_insert(0) += 1;
+        }
+    }
+    hits
+}
+
+struct Tally {
+    kind: &'static str,
+    crashes: usize,
+    kills: usize,
+    resumes: usize,
+    identical: usize,
+}
+
+/// Crash `args` (whose output is `out`) at chosen points and random times,
+/// resume each time, and check the result with `same(out)`.
+fn crash_and_resume(
+    kind: &'static str,
+    args: &[String],
+    out: &Path,
+    seed: u64,
+    same: &dyn Fn(&Path),
+) -> Tally {
+    let (n_points, n_kills) = cases();
+    let hits = trace(args, out);
+    assert!(!hits.is_empty(), "{kind}: no crash points reached");
+    same(out);
+    let started = Instant::now();
+    let _ = std::fs::remove_dir_all(out);
+    let o = pipeline().args(args).output().unwrap();
+    assert!(o.status.success(), "{}", text(&o));
+    let full = started.elapsed();
+    let mut rng = Rng(seed | 1);
+    let mut tally = Tally {
+        kind,
+        crashes: 0,
+        kills: 0,
+        resumes: 0,
+        identical: 0,
+    };
+    let points: Vec<(&String, &u64)> = hits.iter().collect();
+    let resume_and_check = |tally: &mut Tally, what: &str| {
+        let o = pipeline().args(args).output().unwrap();
+        assert!(
+            o.status.success(),
+            "{kind}: resume after {what}: {}",
+            text(&o)
+        );
+        tally.resumes += 1;
+        let left = tmp_files(out);
+        assert!(left.is_empty(), "{kind}: after {what}: left {left:?}");
+        same(out);
+        tally.identical += 1;
+    };
+    for i in 0..n_points {
+        // Every point at least once, then random ones.
+        let (name, count) = points[if i < points.len() {
+            i
+        } else {
+            rng.below(points.len() as u64) as usize
+        }];
+        let k = 1 + rng.below(*count);
+        let _ = std::fs::remove_dir_all(out);
+        let o = pipeline()
+            .args(args)
+            .env("PIPELINE_CRASH_AT", format!("{name}:{k}"))
+            .output()
+            .unwrap();
+        assert!(
+            !o.status.success(),
+            "{kind}: did not crash at {name}:{k}: {}",
+            text(&o)
+        );
+        tally.crashes += 1;
+        resume_and_check(&mut tally, &format!("crash at {name}:{k}"));
+    }
+    for _ in 0..n_kills {
+        let _ = std::fs::remove_dir_all(out);
+        let at = Duration::from_micros(rng.below(full.as_micros() as u64 * 9 / 10));
+        let mut child = pipeline()
+            .args(args)
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .unwrap();
+        std::thread::sleep(at);
+        if child.try_wait().unwrap().is_none() {
+            unsafe { libc::kill(child.id() as i32, libc::SIGKILL) };
+            tally.kills += 1;
+        }
+        child.wait().unwrap();
+        resume_and_check(&mut tally, &format!("SIGKILL after {at:?}"));
+    }
+    eprintln!(
+        "tally {}: {} crash points + {} kills, {} resumes, {} identical outputs",
+        tally.kind, tally.crashes, tally.kills, tally.resumes, tally.identical
+    );
+    tally
+}
+
+fn strings(v: &[&str]) -> Vec<String> {
+    v.iter().map(|s| s.to_string()).collect()
+}
+
+fn ingest_args(cfg: &Path, out: &Path) -> Vec<String> {
+    strings(&[
+        "ingest",
+        "--config",
+        cfg.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--no-progress",
+        "--workers",
+        "2",
+    ])
+}
+
+#[test]
+fn ingest_and_tokenize_survive_crashes_anywhere() {
+    let t = tempfile::tempdir().unwrap();
+    let cfg = g1_config(t.path(), &g1(), 6, 700);
+    let reference = t.path().join("ref-chunks");
+    let o = ingest(&cfg, &reference, &[]);
+    assert!(o.status.success(), "{}", text(&o));
+    let out = t.path().join("chunks");
+    let args = ingest_args(&cfg, &out);
+    crash_and_resume("ingest", &args, &out, 11, &|o| {
+        assert_same_dataset(&reference, o)
+    });
+
+    // Training: a tiny FACT with frequent checkpoints.
+    let fact = t.path().join("fact.toml");
+    std::fs::write(
+        &fact,
+        "checkpoint_every = 5\nvalidate_every = 0\nval_max_chunks = 64\nlog_every = 10\n\
+         [model]\ncode_len = 4\ncode_bits = 6\nd_model = 16\nheads = 2\nenc_layers = 1\n\
+         dec_layers = 1\nmlp_ratio = 2\ntime_freq_dim = 16\ndecode_steps = 2\n\
+         [train]\nsteps = 20\nbatch_size = 16\nlr = 3e-3\nwarmup_steps = 2\nseed = 3\n",
+    )
+    .unwrap();
+    let train = |out: &Path| {
+        strings(&[
+            "train-tokenizer",
+            "--config",
+            fact.to_str().unwrap(),
+            "--data",
+            reference.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+            "--no-progress",
+        ])
+    };
+    let model_ref = t.path().join("ref-fact");
+    let o = pipeline().args(train(&model_ref)).output().unwrap();
+    assert!(o.status.success(), "{}", text(&o));
+    let model = t.path().join("fact");
+    crash_and_resume("train-tokenizer", &train(&model), &model, 13, &|o| {
+        for f in ["model.safetensors", "optimizer.safetensors", "config.json"] {
+            let a = std::fs::read(model_ref.join(f)).unwrap();
+            let b = std::fs::read(o.join(f)).unwrap_or_default();
+            assert!(a == b, "{f} differs after resume");
+        }
+    });
+
+    // Encoding into code shards.
+    let tok = |out: &Path| {
+        strings(&[
+            "tokenize",
+            "--model",
+            model_ref.to_str().unwrap(),
+            "--data",
+            reference.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+            "--rows-per-unit",
+            "400",
+            "--workers",
+            "2",
+            "--no-progress",
+        ])
+    };
+    let codes_ref = t.path().join("ref-codes");
+    let o = pipeline().args(tok(&codes_ref)).output().unwrap();
+    assert!(o.status.success(), "{}", text(&o));
+    let codes = t.path().join("codes");
+    crash_and_resume("tokenize", &tok(&codes), &codes, 17, &|o| {
+        assert_same_dataset(&codes_ref, o)
+    });
+}
+
+/// Runs `args` with written files limited to `limit` bytes (EFBIG instead
+/// of SIGXFSZ), the way a full disk fails writes.
+fn run_with_file_limit(args: &[String], limit: u64) -> Output {
+    let mut c = pipeline();
+    c.args(args);
+    unsafe {
+        c.pre_exec(move || {
+            libc::signal(libc::SIGXFSZ, libc::SIG_IGN);
+            let r = libc::rlimit {
+                rlim_cur: limit,
+                rlim_max: libc::RLIM_INFINITY,
+            };
+            if libc::setrlimit(libc::RLIMIT_FSIZE, &r) != 0 {
+                return Err(std::io::Error::last_os_error());
+            }
+            Ok(())
+        });
+    }
+    c.output().unwrap()
+}
+
+#[test]
+fn a_full_disk_fails_units_cleanly_and_the_job_completes_later() {
+    let t = tempfile::tempdir().unwrap();
+    let cfg = g1_config(t.path(), &g1(), 6, 700);
+    let reference = t.path().join("ref");
+    let o = ingest(&cfg, &reference, &[]);
+    assert!(o.status.success(), "{}", text(&o));
+    let out = t.path().join("out");
+    let args = ingest_args(&cfg, &out);
+    // Shards are larger than 64 KiB; markers and manifests are smaller.
+    let o = run_with_file_limit(&args, 64 * 1024);
+    assert_eq!(o.status.code(), Some(2), "{}", text(&o));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.to_lowercase().contains("file too large"), "{err}");
+    assert!(tmp_files(&out).is_empty(), "{:?}", tmp_files(&out));
+    let o = pipeline().args(&args).output().unwrap();
+    assert!(o.status.success(), "{}", text(&o));
+    assert_same_dataset(&reference, &out);
+}

@@ -1,0 +1,191 @@
+//! Robot recordings through `pipeline ingest`: the real WX200 ROS 1 bag, and
+//! one Franka-style recording written by rosbags' writers in three
+//! containers (ROS 1, ROS 2 MCAP + zstd, ROS 2 SQLite), checked against an
+//! independent rosbags + numpy reference (tests/python/bag_reference.py).
+
+mod common;
+
+use std::path::{Path, PathBuf};
+
+use common::*;
+
+fn python() -> PathBuf {
+    let p = std::env::var_os("PIPELINE_PYTHON")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| repo().join(".venv/bin/python"));
+    assert!(
+        p.exists(),
+        "{} not found: the reference reads bags with rosbags from the project venv; run \
+         scripts/test.sh (it creates the venv) or set PIPELINE_PYTHON",
+        p.display()
+    );
+    p
+}
+
+fn bags() -> PathBuf {
+    repo().join("tests/data/bags")
+}
+
+/// A committed config with its paths made absolute and some text replaced.
+fn config_from(dir: &Path, committed: &str, edits: &[(&str, &str)]) -> PathBuf {
+    let mut cfg = std::fs::read_to_string(repo().join("configs").join(committed)).unwrap();
+    cfg = cfg.replace("\"../tests/", &format!("\"{}/tests/", repo().display()));
+    for (a, b) in edits {
+        assert!(cfg.contains(a), "{a:?} not in {committed}");
+        cfg = cfg.replace(a, b);
+    }
+    let p = dir.join(committed);
+    std::fs::write(&p, cfg).unwrap();
+    p
+}
+
+fn manifest(ds: &Path) -> serde_json::Value {
+    serde_json::from_str(&std::fs::read_to_string(ds.join("manifest.json")).unwrap()).unwrap()
+}
+
+fn reference(ds: &Path, source: &str, recordings: &[PathBuf]) {
+    let o = std::process::Command::new(python())
+        .arg(repo().join("tests/python/bag_reference.py"))
+        .arg(ds)
+        .arg(source)
+        .args(recordings)
+        .output()
+        .expect("reference runs");
+    assert!(o.status.success(), "reference disagrees:\n{}", text(&o));
+    println!("{}", String::from_utf8_lossy(&o.stdout).trim());
+}
+
+#[test]
+fn real_wx200_bag_becomes_chunks_equal_to_the_reference() {
+    let t = tempfile::tempdir().unwrap();
+    let cfg = config_from(t.path(), "bag-wx200.toml", &[]);
+    let out = t.path().join("out");
+    let o = ingest(&cfg, &out, &[]);
+    assert!(o.status.success(), "{}", text(&o));
+    let m = manifest(&out);
+    let rows = m["total_rows"].as_u64().unwrap();
+    // 106 s at 50 Hz; gaps over 0.25 s cut some steps, never add any.
+    assert!((4000..=5301).contains(&rows), "{rows} chunks");
+    assert_eq!(m["attrs"]["sources"][0]["type"], "bag");
+    let inputs = m["provenance"]["inputs"].as_array().unwrap();
+    assert!(
+        inputs
+            .iter()
+            .any(|i| i["path"] == "wx200/waist_diagnostics.bag" && i["bytes"] == 4166220),
+        "{inputs:?}"
+    );
+    let v = run(&["shards", "verify", out.to_str().unwrap()]);
+    assert!(v.status.success(), "{}", text(&v));
+    reference(&out, "wx200", &[bags().join("ros1/waist_diagnostics.bag")]);
+}
+
+fn franka(dir: &Path, file: &str) -> (PathBuf, PathBuf) {
+    let cfg = config_from(
+        dir,
+        "bag-franka.toml",
+        &[("files = [\"franka_ros1.bag\"]", &format!("files = [\"{file}\"]"))],
+    );
+    let named = dir.join(format!("{file}.toml"));
+    std::fs::rename(&cfg, &named).unwrap();
+    let out = dir.join(format!("out-{file}"));
+    let o = ingest(&named, &out, &[]);
+    assert!(o.status.success(), "{file}: {}", text(&o));
+    (out, bags().join("generated").join(file))
+}
+
+fn shard_bytes(ds: &Path) -> Vec<(String, Vec<u8>)> {
+    dataset_files(ds)
+        .into_iter()
+        .filter(|(n, _)| n.ends_with(".parquet") || n == "stats.json")
+        .collect()
+}
+
+#[test]
+fn one_recording_in_three_containers_gives_identical_chunks() {
+    let t = tempfile::tempdir().unwrap();
+    let (ros1, ros1_path) = franka(t.path(), "franka_ros1.bag");
+    let (mcap, mcap_path) = franka(t.path(), "franka_mcap_zstd");
+    let (db3, db3_path) = franka(t.path(), "franka_db3");
+    // Resampled values, statistics and shard bytes do not depend on the
+    // container: only the provenance (input files) differs.
+    let a = shard_bytes(&ros1);
+    assert!(!a.is_empty());
+    assert_eq!(a, shard_bytes(&mcap), "ROS 1 vs ROS 2 MCAP");
+    assert_eq!(a, shard_bytes(&db3), "ROS 1 vs ROS 2 SQLite");
+    // The 0.5 s gap in the arm topic splits the recording in two episodes.
+    let m = manifest(&ros1);
+    assert_eq!(m["attrs"]["episodes"], 2, "{}", m["attrs"]);
+    reference(&ros1, "franka", &[ros1_path]);
+    reference(&mcap, "franka", &[mcap_path]);
+    reference(&db3, "franka", &[db3_path]);
+}
+
+#[test]
+fn a_bad_recording_fails_its_unit_and_the_others_are_ingested() {
+    let t = tempfile::tempdir().unwrap();
+    let dir = t.path().join("recordings");
+    std::fs::create_dir_all(&dir).unwrap();
+    let good = std::fs::read(bags().join("generated/franka_ros1.bag")).unwrap();
+    std::fs::write(dir.join("a_good.bag"), &good).unwrap();
+    // Cut mid-way through: the reader must say where, not panic.
+    std::fs::write(dir.join("b_truncated.bag"), &good[..good.len() / 2]).unwrap();
+    std::fs::write(dir.join("c_good.bag"), &good).unwrap();
+    let cfg = config_from(
+        t.path(),
+        "bag-franka.toml",
+        &[
+            (
+                &format!("\"{}/tests/data/bags/generated\"", repo().display()),
+                &format!("{:?}", dir.display().to_string()),
+            ),
+            ("files = [\"franka_ros1.bag\"]\n", ""),
+        ],
+    );
+    // One unit per recording.
+    let mut text_cfg = std::fs::read_to_string(&cfg).unwrap();
+    text_cfg.push_str("\n[units]\nframes_per_unit = 1\n");
+    std::fs::write(&cfg, text_cfg).unwrap();
+    let out = t.path().join("out");
+    let o = ingest(&cfg, &out, &[]);
+    assert_eq!(o.status.code(), Some(2), "{}", text(&o));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("b_truncated.bag"), "{err}");
+    let m = manifest(&out);
+    // Both good recordings, each split by the gap in two episodes.
+    assert_eq!(m["attrs"]["episodes"], 4, "{}", m["attrs"]);
+    let failed = m["attrs"]["failed_units"].to_string();
+    assert!(failed.contains("b_truncated.bag"), "{failed}");
+}
+
+#[test]
+fn a_wrong_serialization_format_is_rejected_by_name() {
+    let t = tempfile::tempdir().unwrap();
+    let bag = bags().join("rosbag2/rosbag2_tests/resources/mcap/wrong_rmw_test");
+    let cfg = t.path().join("wrong.toml");
+    std::fs::write(
+        &cfg,
+        format!(
+            r#"
+[[sources]]
+name = "wrong"
+type = "bag"
+path = {:?}
+embodiment = "test"
+fps = 10
+instruction = "none"
+[sources.bag]
+[[sources.bag.action]]
+topic = "/test_topic"
+field = "int32_value"
+slots = ["right_arm.0"]
+"#,
+            bag.display().to_string()
+        ),
+    )
+    .unwrap();
+    let o = ingest(&cfg, &t.path().join("out"), &[]);
+    assert_ne!(o.status.code(), Some(0), "{}", text(&o));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("wrong_rmw_test"), "{err}");
+    assert!(err.contains("serialization"), "{err}");
+}

@@ -1,0 +1,192 @@
+//! report.md: the numbers of report.json as tables, with the caveats a
+//! reader needs to interpret them.
+
+use std::fmt::Write;
+use std::path::Path;
+
+use serde_json::Value;
+
+use super::{Family, Report, VariantResult};
+
+fn g(v: f64) -> String {
+    if !v.is_finite() {
+        return "n/a".into();
+    }
+    if v == 0.0 {
+        return "0".into();
+    }
+    if v.abs() >= 1000.0 || v.abs() < 1e-3 {
+        format!("{v:.3e}")
+    } else {
+        format!("{v:.4}")
+    }
+}
+
+fn tokens(r: &VariantResult) -> String {
+    match r.code_len {
+        Some(l) => l.to_string(),
+        None => format!(
+            "{:.1} (p99 {})",
+            r.tokens_per_chunk.mean, r.tokens_per_chunk.p99
+        ),
+    }
+}
+
+/// A comparison at each FACT code length: VQ at the same L, and the FAST
+/// variant with the closest mean token count.
+fn comparisons(report: &Report) -> Vec<String> {
+    let mut lines = Vec::new();
+    for f in report.results.iter().filter(|r| r.family == Family::Fact) {
+        let mut s = format!(
+            "- {} tokens ({:.0} bits): FACT MSE {}",
+            f.code_len.unwrap_or(0),
+            f.bits_per_chunk,
+            g(f.error.mse_norm_mean)
+        );
+        if let Some(v) = report
+            .results
+            .iter()
+            .find(|r| r.family == Family::Vq && r.code_len == f.code_len)
+        {
+            let _ = write!(
+                s,
+                "; VQ-MSE {} ({:.2}x FACT)",
+                g(v.error.mse_norm_mean),
+                v.error.mse_norm_mean / f.error.mse_norm_mean
+            );
+        }
+        let fast = report
+            .results
+            .iter()
+            .filter(|r| matches!(r.family, Family::Fast | Family::FastPlus))
+            .min_by(|a, b| {
+                let da = (a.tokens_per_chunk.mean - f.tokens_per_chunk.mean).abs();
+                let db = (b.tokens_per_chunk.mean - f.tokens_per_chunk.mean).abs();
+                da.total_cmp(&db)
+            });
+        if let Some(x) = fast {
+            let _ = write!(
+                s,
+                "; nearest FAST in length: {} with {:.1} tokens, MSE {} ({:.2}x FACT)",
+                x.name,
+                x.tokens_per_chunk.mean,
+                g(x.error.mse_norm_mean),
+                x.error.mse_norm_mean / f.error.mse_norm_mean
+            );
+        }
+        lines.push(s);
+    }
+    lines
+}
+
+pub fn render(report: &Report, timings: &Value, data_dir: &Path) -> String {
+    let d = &report.data;
+    let mut m = String::new();
+    let _ = writeln!(m, "# Action tokenizer reconstruction report\n");
+    let _ = writeln!(
+        m,
+        "Data: `{}` (manifest xxh3 `{}`, stats xxh3 `{}`), H = {}, S = {}, embodiments {:?}. \
+         Split by episode: {} training episodes / {} chunks, {} validation episodes / {} chunks; \
+         {} validation chunks scored, FAST and binning fitted on {} training chunks.\n",
+        data_dir.display(),
+        d.manifest_xxh3,
+        d.stats_xxh3,
+        d.horizon,
+        d.slots,
+        d.embodiments,
+        d.train_episodes,
+        d.train_chunks,
+        d.val_episodes,
+        d.val_chunks,
+        d.val_chunks_used,
+        d.fit_chunks
+    );
+    let _ = writeln!(
+        m,
+        "MSE is per chunk over valid steps and active slots, then averaged (mean) or the median \
+         over chunks; normalized units are the dataset's [-1, 1] (q01/q99) scaling, raw units are \
+         denormalized with its `stats.json`. Failed decodes count with the chunk they produce \
+         (FAST: all zeros). Robustness: one token per chunk replaced by a different random id \
+         (seeded); `decoded` is the fraction that still decode, MSE is over those.\n"
+    );
+    let _ = writeln!(
+        m,
+        "FAST note: the published FAST+ vocabulary lives on a model hub this machine cannot \
+         reach, so FAST and FAST+ are fitted here with their recipes (FAST: the scales below, \
+         vocab {}; FAST+: scale 10, vocab 2048) on the same training chunks FACT sees. A \
+         universal tokenizer fitted on far more data may compress these chunks differently.\n",
+        report.config["fast"]["vocab_size"]
+    );
+    let _ = writeln!(m, "## Reconstruction (validation)\n");
+    let _ = writeln!(
+        m,
+        "| tokenizer | tokens/chunk | vocab | bits/chunk | MSE norm (mean) | MSE norm (median) | MSE raw (mean) | MSE raw (median) | max abs err (norm) | decode failures | corrupted: decoded | corrupted: MSE norm |"
+    );
+    let _ = writeln!(m, "|---|---|---|---|---|---|---|---|---|---|---|---|");
+    for r in &report.results {
+        let e = &r.error;
+        let rb = &r.robustness;
+        let _ = writeln!(
+            m,
+            "| {} ({}) | {} | {} | {:.0} | {} | {} | {} | {} | {} | {} ({:.2}%) | {:.1}% | {} |",
+            r.family.label(),
+            r.name,
+            tokens(r),
+            r.vocab_size,
+            r.bits_per_chunk,
+            g(e.mse_norm_mean),
+            g(e.mse_norm_median),
+            g(e.mse_raw_mean),
+            g(e.mse_raw_median),
+            g(e.max_abs_err_norm),
+            r.decode_failures,
+            100.0 * r.decode_failure_rate,
+            100.0 * rb.decoded_fraction,
+            rb.error
+                .as_ref()
+                .map(|x| g(x.mse_norm_mean))
+                .unwrap_or_else(|| "n/a".into())
+        );
+    }
+    let cmp = comparisons(report);
+    if !cmp.is_empty() {
+        let _ = writeln!(m, "\n## At equal code length\n");
+        for l in cmp {
+            let _ = writeln!(m, "{l}");
+        }
+    }
+    if !report.skipped.is_empty() {
+        let _ = writeln!(m, "\n## Not evaluated\n");
+        for s in &report.skipped {
+            let _ = writeln!(m, "- {s}");
+        }
+    }
+    let _ = writeln!(
+        m,
+        "\n## Figures\n\n![MSE vs tokens per chunk](mse_vs_tokens.svg)\n\n![Per-dimension MSE](per_dim.svg)\n"
+    );
+    let _ = writeln!(
+        m,
+        "## Speed (this machine, {} scoring threads; not part of report.json)\n",
+        timings["threads"]
+    );
+    let _ = writeln!(
+        m,
+        "| tokenizer | encode chunks/s | decode chunks/s | fit or load s | training s |"
+    );
+    let _ = writeln!(m, "|---|---|---|---|---|");
+    for r in &report.results {
+        let t = &timings["variants"][&r.name];
+        let num = |v: &Value| v.as_f64().map(g).unwrap_or_else(|| "-".into());
+        let _ = writeln!(
+            m,
+            "| {} | {} | {} | {} | {} |",
+            r.name,
+            num(&t["encode_chunks_per_s"]),
+            num(&t["decode_chunks_per_s"]),
+            num(&t["fit_or_load_s"]),
+            num(&t["train_wall_s_total"])
+        );
+    }
+    m
+}

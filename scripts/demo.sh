@@ -1,7 +1,9 @@
 #!/usr/bin/env bash
-# The main job end to end on the bundled real Unitree G1 dataset, with the
-# embedded defaults (local executor, local files):
-#   ingest -> verify -> train the FACT tokenizer (short CPU run) -> tokenize -> verify.
+# The main job end to end on the bundled real data, with the embedded
+# defaults (local executor, local files):
+#   G1 LeRobot episodes: ingest -> verify -> train the FACT tokenizer (short
+#   CPU run) -> tokenize -> verify; VQA ingest + template embodied VQA ->
+#   curriculum stages 2 and 3; and the real WX200 ROS 1 bag -> chunks.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 scripts/setup.sh
@@ -13,9 +15,16 @@ bin="$CARGO_TARGET_DIR/release/pipeline"
 "$bin" train-tokenizer --config configs/fact-demo.toml --data out/demo-g1 --out out/fact-demo
 "$bin" tokenize --model out/fact-demo --data out/demo-g1 --out out/codes-demo
 "$bin" shards verify out/codes-demo
+"$bin" ingest-vqa --config configs/vqa-demo.toml --out out/vqa-demo
+"$bin" make-embodied-vqa --chunks out/demo-g1 --out out/embodied-g1 --video-root data/lerobot-v21-unitree-g1
+"$bin" mix --stage 2 --config configs/mix-paper.toml --out out/mix-stage2
+"$bin" mix --stage 3 --config configs/mix-paper.toml --out out/mix-stage3
+"$bin" ingest --config configs/bag-wx200.toml --out out/bag-wx200
 echo
 echo "Chunks:        out/demo-g1   ($bin shards inspect out/demo-g1)"
 echo "Statistics:    out/demo-g1/stats.json"
 echo "Tokenizer:     out/fact-demo (train_report.json: validation MSE)"
 echo "Action codes:  out/codes-demo ($bin shards inspect out/codes-demo)"
+echo "Stage streams: out/mix-stage2, out/mix-stage3 (python/vla_stream reads them)"
+echo "WX200 bag:     out/bag-wx200 ($bin bag info tests/data/bags/ros1/waist_diagnostics.bag)"
 echo "Job progress:  $bin jobs status out/demo-g1"

@@ -10,24 +10,12 @@
 
 mod common;
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use common::*;
 use serde_json::{json, Value};
 use tokenize::baselines::{Binning, Fast, FastConfig};
 use tokenize::{ActionTokenizer, ChunkDataset, OwnedChunks, Rng};
-
-fn python() -> PathBuf {
-    let p = std::env::var_os("PIPELINE_PYTHON")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| repo().join(".venv/bin/python"));
-    assert!(
-        p.exists(),
-        "{} not found: run scripts/test.sh (it creates the venv) or set PIPELINE_PYTHON",
-        p.display()
-    );
-    p
-}
 
 /// `.npy` v1.0 little-endian float32 [n, H, A].
 fn write_npy_f32(path: &Path, shape: [usize; 3], data: &[f32]) {

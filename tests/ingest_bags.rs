@@ -9,19 +9,6 @@ use std::path::{Path, PathBuf};
 
 use common::*;
 
-fn python() -> PathBuf {
-    let p = std::env::var_os("PIPELINE_PYTHON")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| repo().join(".venv/bin/python"));
-    assert!(
-        p.exists(),
-        "{} not found: the reference reads bags with rosbags from the project venv; run \
-         scripts/test.sh (it creates the venv) or set PIPELINE_PYTHON",
-        p.display()
-    );
-    p
-}
-
 fn bags() -> PathBuf {
     repo().join("tests/data/bags")
 }
@@ -83,7 +70,10 @@ fn franka(dir: &Path, file: &str) -> (PathBuf, PathBuf) {
     let cfg = config_from(
         dir,
         "bag-franka.toml",
-        &[("files = [\"franka_ros1.bag\"]", &format!("files = [\"{file}\"]"))],
+        &[(
+            "files = [\"franka_ros1.bag\"]",
+            &format!("files = [\"{file}\"]"),
+        )],
     );
     let named = dir.join(format!("{file}.toml"));
     std::fs::rename(&cfg, &named).unwrap();

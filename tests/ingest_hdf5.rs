@@ -15,19 +15,6 @@ use arrow_array::{
 };
 use common::*;
 
-fn python() -> PathBuf {
-    let p = std::env::var_os("PIPELINE_PYTHON")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| repo().join(".venv/bin/python"));
-    assert!(
-        p.exists(),
-        "{} not found: the HDF5 fixtures are built with h5py from the project venv; run \
-         scripts/test.sh (it creates the venv) or set PIPELINE_PYTHON",
-        p.display()
-    );
-    p
-}
-
 /// The fixtures, built once per test binary into a temporary folder.
 fn fixtures() -> &'static Path {
     static DIR: OnceLock<tempfile::TempDir> = OnceLock::new();

@@ -215,14 +215,6 @@ fn rows_of(dir: &Path) -> u64 {
     shards::Manifest::load(dir).unwrap().total_rows
 }
 
-fn python() -> PathBuf {
-    let p = std::env::var_os("PIPELINE_PYTHON")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| repo().join(".venv/bin/python"));
-    assert!(p.exists(), "{} not found: set PIPELINE_PYTHON", p.display());
-    p
-}
-
 #[test]
 fn stream_is_identical_for_1_and_2_workers_and_plan_only_matches() {
     let i = inputs();

@@ -15,19 +15,6 @@ use serde_json::Value;
 const BINS: f64 = 256.0;
 const HIGH_SCALE: f64 = 200.0;
 
-fn python() -> PathBuf {
-    let p = std::env::var_os("PIPELINE_PYTHON")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| repo().join(".venv/bin/python"));
-    assert!(
-        p.exists(),
-        "{} not found: the SVG check parses with Python's XML parser from the project venv; \
-         run scripts/test.sh (it creates the venv) or set PIPELINE_PYTHON",
-        p.display()
-    );
-    p
-}
-
 fn write_config(dir: &Path, data: &Path, per_dim: &str) -> PathBuf {
     let cfg = format!(
         r#"
@@ -219,6 +206,21 @@ fn recon_report_end_to_end() {
         let fails = r["decode_failures"].as_u64().unwrap() as usize;
         assert!(fails <= val_n);
         assert!((f(&r["decode_failure_rate"]) - fails as f64 / val_n as f64).abs() < 1e-12);
+        // Silent corruptions (FAST's out-of-range coefficients) are counted,
+        // and the trusted error leaves out exactly them and the failures.
+        let silent = r["silent_corruptions"].as_u64().unwrap() as usize;
+        if fails + silent == 0 {
+            assert!(r["error_trusted"].is_null(), "{name}: {r}");
+        } else if fails + silent < val_n {
+            let trusted = r["error_trusted"]["chunks"].as_u64().unwrap() as usize;
+            assert_eq!(
+                trusted,
+                r["error"]["chunks"].as_u64().unwrap() as usize - fails - silent
+            );
+        }
+        if !name.starts_with("fast") {
+            assert_eq!(silent, 0, "{name}");
+        }
         let rb = &r["robustness"];
         let (corr, dec) = (
             rb["corrupted"].as_u64().unwrap() as usize,

@@ -15,19 +15,6 @@ use common::*;
 use ingest::ros::python::{rosbags_decode_all, RosbagsTypestore};
 use ingest::ros::{open_bag, Decoder, DefinitionSource, RosError};
 
-fn python() -> PathBuf {
-    let p = std::env::var_os("PIPELINE_PYTHON")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| repo().join(".venv/bin/python"));
-    assert!(
-        p.exists(),
-        "{} not found: the oracle is rosbags from the project venv; run scripts/test.sh \
-         (it creates the venv) or set PIPELINE_PYTHON",
-        p.display()
-    );
-    p
-}
-
 fn bags_root() -> PathBuf {
     repo().join("tests/data/bags")
 }

@@ -12,6 +12,22 @@ pub fn g1() -> PathBuf {
     repo().join("data/lerobot-v21-unitree-g1")
 }
 
+/// The project venv's Python (numpy, pyarrow, polars, h5py, rosbags, scipy,
+/// tokenizers), which the suite's independent references and fixture
+/// builders run under.
+pub fn python() -> PathBuf {
+    let p = std::env::var_os("PIPELINE_PYTHON")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| repo().join(".venv/bin/python"));
+    assert!(
+        p.exists(),
+        "{} not found: the suite's Python references run in the project venv; run \
+         scripts/test.sh (it creates the venv) or set PIPELINE_PYTHON",
+        p.display()
+    );
+    p
+}
+
 pub fn pipeline() -> Command {
     let mut c = Command::new(env!("CARGO_BIN_EXE_pipeline"));
     c.env("RUST_LOG", "warn");

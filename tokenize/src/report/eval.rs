@@ -29,6 +29,12 @@ pub trait Scored: Send + Sync {
         let d = self.tokenizer().decode(codes, seed)?;
         Ok((d, vec![false; codes.len()]))
     }
+    /// Per chunk: decoded to the right shape but known to be wrong in a way
+    /// the tokenizer does not report as a failure (FAST: a coefficient
+    /// outside the fitted range, the dropped-byte case). None: no such case.
+    fn silent_corruptions(&self, _codes: &[Vec<u32>]) -> Result<Option<Vec<bool>>, TokenizeError> {
+        Ok(None)
+    }
 }
 
 impl Scored for Fact {
@@ -109,6 +115,9 @@ pub struct Robustness {
     /// Of those, how many still decoded (no decode failure).
     pub decoded: usize,
     pub decoded_fraction: f64,
+    /// Of the decoded ones, how many are silently corrupted (see
+    /// `VariantResult::silent_corruptions`).
+    pub silent_corruptions: usize,
     /// Error of the corrupted chunks that decoded.
     pub error: Option<ErrorSummary>,
 }
@@ -131,6 +140,13 @@ pub struct VariantResult {
     /// Chunks whose decode failed (FAST: zero-chunk events).
     pub decode_failures: usize,
     pub decode_failure_rate: f64,
+    /// Chunks that decoded without a failure but are known to be wrong
+    /// (FAST: a coefficient outside the fitted range came back as U+FFFD,
+    /// the reference's silent dropped-byte case). Included in `error`.
+    pub silent_corruptions: usize,
+    /// `error` over the chunks that neither failed nor are silently
+    /// corrupted; None when that is every chunk (then it equals `error`).
+    pub error_trusted: Option<ErrorSummary>,
     pub robustness: Robustness,
     /// Per embodiment and filled slot, pooled over chunks and steps.
     pub per_dim: Vec<DimError>,
@@ -302,6 +318,22 @@ pub fn score(
     let tokens = Dist::of(&lens);
     let vocab = t.vocab_size();
     let failures = failed.iter().filter(|&&f| f).count();
+    let silent = tok.silent_corruptions(&codes)?;
+    let silent_count = silent
+        .as_ref()
+        .map_or(0, |v| v.iter().filter(|&&x| x).count());
+    let error_trusted = if failures + silent_count == 0 {
+        None
+    } else {
+        let keep: Vec<usize> = (0..val.n)
+            .filter(|&i| !failed[i] && !silent.as_ref().is_some_and(|v| v[i]))
+            .collect();
+        let mut sub = Vec::with_capacity(keep.len() * h * s);
+        for &i in &keep {
+            sub.extend_from_slice(&recon[i * h * s..(i + 1) * h * s]);
+        }
+        (!keep.is_empty()).then(|| summary(&chunk_errors(val, &sub, &keep, units)))
+    };
 
     // Robustness: one token replaced per chunk.
     let bad = corrupt(&codes, vocab, seed);
@@ -323,6 +355,8 @@ pub fn score(
     for &i in &decoded {
         sub.extend_from_slice(&recon_bad[i * h * s..(i + 1) * h * s]);
     }
+    let silent_bad = tok.silent_corruptions(&bad)?;
+    let robust_silent = silent_bad.map_or(0, |v| decoded.iter().filter(|&&i| v[i]).count());
     let robust_error = if decoded.is_empty() {
         None
     } else {
@@ -340,10 +374,13 @@ pub fn score(
         error,
         decode_failures: failures,
         decode_failure_rate: failures as f64 / val.n.max(1) as f64,
+        silent_corruptions: silent_count,
+        error_trusted,
         robustness: Robustness {
             corrupted: corrupted.len(),
             decoded: decoded.len(),
             decoded_fraction: decoded.len() as f64 / corrupted.len().max(1) as f64,
+            silent_corruptions: robust_silent,
             error: robust_error,
         },
         per_dim,

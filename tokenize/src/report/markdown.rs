@@ -107,7 +107,11 @@ pub fn render(report: &Report, timings: &Value, data_dir: &Path) -> String {
          over chunks; normalized units are the dataset's [-1, 1] (q01/q99) scaling, raw units are \
          denormalized with its `stats.json`. Failed decodes count with the chunk they produce \
          (FAST: all zeros). Robustness: one token per chunk replaced by a different random id \
-         (seeded); `decoded` is the fraction that still decode, MSE is over those.\n"
+         (seeded); `decoded` is the fraction that still decode, MSE is over those. Silent \
+         corruptions are decodes the tokenizer reports as successful but that are known wrong \
+         (FAST: a coefficient outside the range seen in fit loses bytes in the byte-level BPE \
+         and returns as U+FFFD, i.e. 65533 + min); they are included in the MSE, and \
+         `trusted` is the MSE without them and without failed decodes.\n"
     );
     let _ = writeln!(
         m,
@@ -120,15 +124,18 @@ pub fn render(report: &Report, timings: &Value, data_dir: &Path) -> String {
     let _ = writeln!(m, "## Reconstruction (validation)\n");
     let _ = writeln!(
         m,
-        "| tokenizer | tokens/chunk | vocab | bits/chunk | MSE norm (mean) | MSE norm (median) | MSE raw (mean) | MSE raw (median) | max abs err (norm) | decode failures | corrupted: decoded | corrupted: MSE norm |"
+        "| tokenizer | tokens/chunk | vocab | bits/chunk | MSE norm (mean) | MSE norm (median) | MSE raw (mean) | MSE raw (median) | max abs err (norm) | decode failures | silent corruptions | MSE norm (mean, trusted) | corrupted: decoded | corrupted: MSE norm |"
     );
-    let _ = writeln!(m, "|---|---|---|---|---|---|---|---|---|---|---|---|");
+    let _ = writeln!(
+        m,
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"
+    );
     for r in &report.results {
         let e = &r.error;
         let rb = &r.robustness;
         let _ = writeln!(
             m,
-            "| {} ({}) | {} | {} | {:.0} | {} | {} | {} | {} | {} | {} ({:.2}%) | {:.1}% | {} |",
+            "| {} ({}) | {} | {} | {:.0} | {} | {} | {} | {} | {} | {} ({:.2}%) | {} | {} | {:.1}% | {} |",
             r.family.label(),
             r.name,
             tokens(r),
@@ -141,6 +148,11 @@ pub fn render(report: &Report, timings: &Value, data_dir: &Path) -> String {
             g(e.max_abs_err_norm),
             r.decode_failures,
             100.0 * r.decode_failure_rate,
+            r.silent_corruptions,
+            r.error_trusted
+                .as_ref()
+                .map(|x| g(x.mse_norm_mean))
+                .unwrap_or_else(|| g(e.mse_norm_mean)),
             100.0 * rb.decoded_fraction,
             rb.error
                 .as_ref()

@@ -1,19 +1,25 @@
 """Side-by-side recording benchmark (run by bench/bags_bench.sh).
 
-Three ways to turn one bag of N sensor_msgs/JointState messages into
-normalized 30-step chunks of the arm joints at 50 Hz:
+One ROS 2 MCAP bag of N sensor_msgs/JointState messages (100 Hz), written
+by rosbags' own writer, turned into normalized 30-step chunks of the 7 arm
+joints at 50 Hz, two ways at two depths:
 
-  native          `pipeline ingest` (release): read, decode, resample,
-                  statistics, chunks, zstd Parquet shards.
-  rosbags         pure Python: rosbags AnyReader + deserialize_cdr, numpy
-                  interpolation, the same q01/q99 normalization and chunk
-                  windows built in memory (no files written).
-  rosbags (pyo3)  `pipeline bag dump --via rosbags`: rosbags decoding
-                  called from the pipeline binary through pyo3 (decode and
-                  render only: the floor of any pyo3 route).
+  read + decode + resample + statistics
+    native   `pipeline stats` (release)
+    rosbags  AnyReader + deserialize_cdr, numpy interpolation, q01/q99
+  end to end into chunk shards (unified 49-slot layout, zstd Parquet)
+    native   `pipeline ingest`: the above, then normalize, cut H x S
+             windows and write the shards
+    rosbags  the above, then the same windows built with numpy and
+             written with pyarrow (zstd, 1024-row row groups)
+  rosbags through pyo3
+    `pipeline bag dump --via rosbags`: rosbags decoding called from the
+    pipeline binary (decode and render only: the floor of any pyo3 route)
 
-Prints messages/s for each and the ratios in one table.
+Prints messages/s for each and the native ratio in one table.
 """
+import json
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -21,15 +27,17 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
 from rosbags.highlevel import AnyReader
 
 ROOT = Path(__file__).resolve().parent.parent
 PIPELINE, N = sys.argv[1], int(sys.argv[2])
-H, FPS = 30, 50.0
+H, FPS, S = 30, 50.0, 49
 JOINTS = [f"panda_joint{i}" for i in range(1, 8)]
 
 
-def native(bag: Path, tmp: Path) -> float:
+def config(bag: Path, tmp: Path) -> Path:
     cfg = tmp / "bench.toml"
     cfg.write_text(f"""
 [[sources]]
@@ -48,14 +56,25 @@ slots = ["right_arm.0-6"]
 [chunk]
 horizon = {H}
 """.replace("'", '"'))
+    return cfg
+
+
+def native(bag: Path, tmp: Path, command: str) -> float:
+    cfg = config(bag, tmp)
     out = tmp / "out"
+    shutil.rmtree(out, ignore_errors=True)  # a finished job would be skipped, not redone
     t = time.perf_counter()
-    subprocess.run([PIPELINE, "ingest", "--config", str(cfg), "--out", str(out), "--no-progress", "--force"],
+    subprocess.run([PIPELINE, command, "--config", str(cfg), "--out", str(out), "--no-progress"],
                    check=True, stderr=subprocess.DEVNULL, stdout=subprocess.DEVNULL)
-    return time.perf_counter() - t
+    elapsed = time.perf_counter() - t
+    if command == "ingest":
+        m = json.loads((out / "manifest.json").read_text())
+        # N messages at 100 Hz resampled to 50 Hz: one chunk per step.
+        assert abs(m["total_rows"] - ((N - 1) // 2 + 1)) <= 1, m["total_rows"]
+    return elapsed
 
 
-def python_reference(bag: Path) -> float:
+def python_reference(bag: Path, tmp: Path, write: bool) -> float:
     t = time.perf_counter()
     times, rows = [], []
     with AnyReader([bag]) as r:
@@ -69,10 +88,19 @@ def python_reference(bag: Path) -> float:
     grid = ts[0] + np.arange(int(np.floor((ts[-1] - ts[0]) * FPS + 1e-9)) + 1) / FPS
     res = np.stack([np.interp(grid, ts, vals[:, d]) for d in range(vals.shape[1])], axis=1)
     q01, q99 = np.quantile(res, 0.01, axis=0), np.quantile(res, 0.99, axis=0)
-    norm = (res - q01) / np.where(q99 > q01, q99 - q01, 1) * 2 - 1
+    if not write:
+        return time.perf_counter() - t
+    norm = np.zeros((len(grid), S), dtype=np.float32)
+    norm[:, 7:14] = (res - q01) / np.where(q99 > q01, q99 - q01, 1) * 2 - 1  # right_arm.0-6
     idx = np.minimum(np.arange(len(grid))[:, None] + np.arange(H)[None, :], len(grid) - 1)
-    chunks = norm[idx].astype(np.float32)
-    assert chunks.shape == (len(grid), H, 7)
+    chunks = norm[idx].reshape(len(grid), H * S)
+    table = pa.table({
+        "episode_index": pa.array(np.zeros(len(grid), dtype=np.int64)),
+        "start_frame": pa.array(np.arange(len(grid), dtype=np.int64)),
+        "actions": pa.FixedSizeListArray.from_arrays(pa.array(chunks.reshape(-1)), H * S),
+    })
+    pq.write_table(table, tmp / "reference.parquet", compression="zstd", compression_level=3,
+                   row_group_size=1024)
     return time.perf_counter() - t
 
 
@@ -92,16 +120,22 @@ def main():
         bag = tmp / f"bench_joint_states_{N}"
         size = sum(f.stat().st_size for f in bag.iterdir())
         print(f"bag: {N} JointState messages (7 joints), ROS 2 MCAP, {size / 2**20:.1f} MiB")
-        native(bag, tmp)  # warm the page cache and the binary
-        runs = {
-            "native pipeline ingest": min(native(bag, tmp) for _ in range(3)),
-            "rosbags pure Python": python_reference(bag),
-            "rosbags through pyo3": pyo3(bag),
-        }
-        base = runs["native pipeline ingest"]
-        print(f"{'path':<26}{'seconds':>10}{'msg/s':>14}{'native is':>12}")
-        for name, s in runs.items():
-            print(f"{name:<26}{s:>10.3f}{N / s:>14,.0f}{s / base:>11.1f}x")
+        native(bag, tmp, "ingest")  # warm the page cache and the binary
+        rows = [
+            ("read+decode+resample+stats", "native pipeline stats",
+             min(native(bag, tmp, "stats") for _ in range(3)),
+             "rosbags + numpy", python_reference(bag, tmp, False)),
+            ("end to end into chunk shards", "native pipeline ingest",
+             min(native(bag, tmp, "ingest") for _ in range(3)),
+             "rosbags + numpy + pyarrow", python_reference(bag, tmp, True)),
+        ]
+        print(f"{'stage':<30}{'path':<28}{'seconds':>9}{'msg/s':>12}{'ratio':>9}")
+        for stage, nname, ns, rname, rs in rows:
+            print(f"{stage:<30}{nname:<28}{ns:>9.3f}{N / ns:>12,.0f}{'1.0x':>9}")
+            print(f"{'':<30}{rname:<28}{rs:>9.3f}{N / rs:>12,.0f}{rs / ns:>8.1f}x")
+        p = pyo3(bag)
+        print(f"{'decode through pyo3':<30}{'rosbags via pipeline':<28}{p:>9.3f}{N / p:>12,.0f}"
+              f"{p / rows[0][2]:>8.1f}x (vs native stats)")
 
 
 main()

@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Recording ingest benchmark: JointState messages/s read + decoded +
-# resampled into chunks, the native pipeline versus rosbags (pure Python,
-# and through pyo3), on one ROS 2 MCAP bag written by rosbags' own writer.
+# resampled (+ statistics), and end to end into chunk shards, the native
+# pipeline versus rosbags + numpy (+ pyarrow for the shards), plus rosbags
+# decoding through pyo3, on one ROS 2 MCAP bag written by rosbags' writer.
 # Usage: bench/bags_bench.sh [MESSAGES]   (default 120000)
 set -euo pipefail
 cd "$(dirname "$0")/.."

@@ -11,7 +11,7 @@
 # toolchain RUSTC_BOOTSTRAP=1 lets cargo-fuzz pass its -Z flags. Crashers
 # land in fuzz/artifacts/<target>/; copy each into fuzz/regressions/<target>/
 # once fixed, where tests/fuzz_regressions.rs replays it. One libFuzzer
-# summary line per target goes to $FUZZ_LOG (default fuzz/fuzz-summary.txt).
+# summary line per target goes to $FUZZ_LOG (default fuzz/corpus/summary.txt).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 source scripts/env.sh
@@ -45,7 +45,7 @@ seed() {  # seed <target> <dir>: the bundled real files a target starts from
   mkdir -p "$d"
   case "$t" in
     mcap) cp $b/generated/franka_mcap_zstd/*.mcap $b/rosbag2/rosbag2_tests/resources/mcap/cdr_test/*.mcap "$d"/ ;;
-    ros1bag) cp $b/generated/franka_ros1.bag $b/ros1/example.bag $b/ros1/example-lz4.bag $b/ros1/example-bz2.bag "$d"/ ;;
+    ros1bag) cp $b/generated/franka_ros1.bag $b/ros1/example-unsorted-chunks.bag $b/ros1/no-messages.bag $b/ros1/example-bz2.bag "$d"/ ;;
     tfrecord) head -c 200000 tests/data/rlds-bridge-debug/1.0.0/bridge_dataset-train.tfrecord-00000-of-00001 > "$d"/bridge-head ;;
     manifest) cp tests/data/golden/action_chunks_v1/manifest.json "$d"/ ;;
     cdr|ros1msg|msgdef) "$PIPELINE_PYTHON" - "$t" "$d" <<'PY'
@@ -79,7 +79,7 @@ PY
 }
 
 work="${FUZZ_WORK:-fuzz/corpus}"
-log="${FUZZ_LOG:-fuzz/fuzz-summary.txt}"
+log="${FUZZ_LOG:-$work/summary.txt}"
 : > "$log"
 for t in "${targets[@]}"; do
   seed "$t" "$work/$t-seeds"

@@ -188,13 +188,18 @@ impl BagSource {
             conns.iter().map(|c| (c.topic.as_str(), c)).collect();
         let missing = |topic: &str| {
             let have: Vec<&str> = by_topic.keys().copied().collect();
-            IngestError::meta(
-                &path,
+            let reason = if have.is_empty() {
+                format!(
+                    "topic {topic} is not in the recording: it has no readable topics \
+                     (empty, or damaged before its first connection: see the reader's warning)"
+                )
+            } else {
                 format!(
                     "topic {topic} is not in the recording (it has: {})",
                     have.join(", ")
-                ),
-            )
+                )
+            };
+            IngestError::meta(&path, reason)
         };
         // Streams: action maps, then state maps, each one stream.
         let maps: Vec<&TopicMap> = self.opts.action.iter().chain(&self.opts.state).collect();

@@ -1,4 +1,5 @@
-//! Crash-resume fault injection over every job kind.
+//! Crash-resume fault injection over every job kind: ingest, training,
+//! tokenize, mix and the report (its training units and evaluation).
 //!
 //! Each job is first run uninterrupted (the reference), then crashed many
 //! times and resumed: at named crash points inside shard writes, marker and
@@ -196,7 +197,7 @@ fn ingest_args(cfg: &Path, out: &Path) -> Vec<String> {
 }
 
 #[test]
-fn ingest_and_tokenize_survive_crashes_anywhere() {
+fn every_job_kind_survives_crashes_anywhere() {
     let t = tempfile::tempdir().unwrap();
     let cfg = g1_config(t.path(), &g1(), 6, 700);
     let reference = t.path().join("ref-chunks");
@@ -265,6 +266,104 @@ fn ingest_and_tokenize_survive_crashes_anywhere() {
     let codes = t.path().join("codes");
     crash_and_resume("tokenize", &tok(&codes), &codes, 17, &|o| {
         assert_same_dataset(&codes_ref, o)
+    });
+
+    // Mixing the codes with general VQA into a stage stream.
+    let vqa_cfg = t.path().join("vqa.toml");
+    std::fs::write(
+        &vqa_cfg,
+        format!(
+            "data_root = \"{0}/tests/data/vqa\"\n[[files]]\npath = \"{0}/tests/data/vqa/demo/single_images.json\"\nformat = \"llava\"\nsource = \"qwen_demo\"\ncategory = \"general\"\n",
+            repo().display()
+        ),
+    )
+    .unwrap();
+    let vqa = t.path().join("vqa");
+    let o = job_command("ingest-vqa", &vqa_cfg, &vqa, &[]);
+    assert!(o.status.success(), "{}", text(&o));
+    let mix_cfg = t.path().join("mix.toml");
+    std::fs::write(
+        &mix_cfg,
+        format!(
+            "seed = 5\nglobal_batch = 8\nsteps_per_unit = 4\n[tokens]\naction_offset = 151665\n\
+             action_count = 256\n[shards]\nrow_group_rows = 16\n[[sources]]\nid = \"general\"\n\
+             path = \"{}\"\n[[sources]]\nid = \"action\"\npath = \"{}\"\n[[stage]]\nid = 2\n\
+             steps = 40\n[[stage.sources]]\nsource = \"general\"\nweight = 0.25\n\
+             [[stage.sources]]\nsource = \"action\"\nweight = 0.75\n",
+            vqa.display(),
+            codes_ref.display()
+        ),
+    )
+    .unwrap();
+    let mix = |out: &Path| {
+        strings(&[
+            "mix",
+            "--stage",
+            "2",
+            "--config",
+            mix_cfg.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+            "--workers",
+            "2",
+            "--no-progress",
+        ])
+    };
+    let mix_ref = t.path().join("ref-mix");
+    let o = pipeline().args(mix(&mix_ref)).output().unwrap();
+    assert!(o.status.success(), "{}", text(&o));
+    let stream = t.path().join("mix");
+    crash_and_resume("mix", &mix(&stream), &stream, 19, &|o| {
+        assert_same_dataset(&mix_ref, o)
+    });
+
+    // The report's training units (FACT and VQ) and its evaluation.
+    let mut rep = std::fs::read_to_string(repo().join("configs/report-demo.toml")).unwrap();
+    for (a, b) in [
+        (
+            "data = \"../out/demo-g1\"",
+            format!("data = {:?}", reference.display().to_string()),
+        ),
+        ("out = \"../out/report-demo\"\n", String::new()),
+        ("code_lens = [2, 4]", "code_lens = [2]".to_string()),
+        ("scales = [5.0, 200.0]", "scales = [5.0]".to_string()),
+        (
+            "\"fact-L4\", \"vq-L4\"",
+            "\"fact-L2\", \"vq-L2\"".to_string(),
+        ),
+    ] {
+        assert!(rep.contains(a), "{a} not in configs/report-demo.toml");
+        rep = rep.replace(a, &b);
+    }
+    let rep_cfg = t.path().join("report.toml");
+    std::fs::write(&rep_cfg, rep).unwrap();
+    let report = |out: &Path| {
+        strings(&[
+            "report",
+            "recon",
+            "--config",
+            rep_cfg.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+            "--workers",
+            "2",
+            "--no-progress",
+        ])
+    };
+    let rep_ref = t.path().join("ref-report");
+    let o = pipeline().args(report(&rep_ref)).output().unwrap();
+    assert!(o.status.success(), "{}", text(&o));
+    let rep_out = t.path().join("report");
+    crash_and_resume("report", &report(&rep_out), &rep_out, 23, &|o| {
+        for f in [
+            "report.json",
+            "models/fact-L2/model.safetensors",
+            "models/vq-L2/model.safetensors",
+        ] {
+            let a = std::fs::read(rep_ref.join(f)).unwrap();
+            let b = std::fs::read(o.join(f)).unwrap_or_default();
+            assert!(a == b, "{f} differs after resume");
+        }
     });
 }
 

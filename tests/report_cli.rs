@@ -206,20 +206,20 @@ fn recon_report_end_to_end() {
         let fails = r["decode_failures"].as_u64().unwrap() as usize;
         assert!(fails <= val_n);
         assert!((f(&r["decode_failure_rate"]) - fails as f64 / val_n as f64).abs() < 1e-12);
-        // Silent corruptions (FAST's out-of-range coefficients) are counted,
-        // and the trusted error leaves out exactly them and the failures.
-        let silent = r["silent_corruptions"].as_u64().unwrap() as usize;
-        if fails + silent == 0 {
-            assert!(r["error_trusted"].is_null(), "{name}: {r}");
-        } else if fails + silent < val_n {
-            let trusted = r["error_trusted"]["chunks"].as_u64().unwrap() as usize;
+        // Out-of-range decodes (FAST) are counted, and the in-range error
+        // leaves out exactly them and the failures.
+        let oor = r["out_of_range_decodes"].as_u64().unwrap() as usize;
+        if fails + oor == 0 {
+            assert!(r["error_in_range"].is_null(), "{name}: {r}");
+        } else if fails + oor < val_n {
+            let in_range = r["error_in_range"]["chunks"].as_u64().unwrap() as usize;
             assert_eq!(
-                trusted,
-                r["error"]["chunks"].as_u64().unwrap() as usize - fails - silent
+                in_range,
+                r["error"]["chunks"].as_u64().unwrap() as usize - fails - oor
             );
         }
         if !name.starts_with("fast") {
-            assert_eq!(silent, 0, "{name}");
+            assert_eq!(oor, 0, "{name}");
         }
         let rb = &r["robustness"];
         let (corr, dec) = (

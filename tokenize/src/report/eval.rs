@@ -29,10 +29,15 @@ pub trait Scored: Send + Sync {
         let d = self.tokenizer().decode(codes, seed)?;
         Ok((d, vec![false; codes.len()]))
     }
-    /// Per chunk: decoded to the right shape but known to be wrong in a way
-    /// the tokenizer does not report as a failure (FAST: a coefficient
-    /// outside the fitted range, the dropped-byte case). None: no such case.
-    fn silent_corruptions(&self, _codes: &[Vec<u32>]) -> Result<Option<Vec<bool>>, TokenizeError> {
+    /// Per chunk: decoded to the right shape but with a value the tokenizer
+    /// cannot vouch for, without reporting a failure (FAST: a coefficient
+    /// outside the range seen in fit, either carried through or, when the
+    /// byte-level BPE dropped its bytes, returned as U+FFFD = 65533 + min).
+    /// None: the tokenizer has no such case.
+    fn out_of_range_decodes(
+        &self,
+        _codes: &[Vec<u32>],
+    ) -> Result<Option<Vec<bool>>, TokenizeError> {
         Ok(None)
     }
 }
@@ -115,9 +120,9 @@ pub struct Robustness {
     /// Of those, how many still decoded (no decode failure).
     pub decoded: usize,
     pub decoded_fraction: f64,
-    /// Of the decoded ones, how many are silently corrupted (see
-    /// `VariantResult::silent_corruptions`).
-    pub silent_corruptions: usize,
+    /// Of the decoded ones, how many are out-of-range decodes (see
+    /// `VariantResult::out_of_range_decodes`).
+    pub out_of_range_decodes: usize,
     /// Error of the corrupted chunks that decoded.
     pub error: Option<ErrorSummary>,
 }
@@ -140,13 +145,13 @@ pub struct VariantResult {
     /// Chunks whose decode failed (FAST: zero-chunk events).
     pub decode_failures: usize,
     pub decode_failure_rate: f64,
-    /// Chunks that decoded without a failure but are known to be wrong
-    /// (FAST: a coefficient outside the fitted range came back as U+FFFD,
-    /// the reference's silent dropped-byte case). Included in `error`.
-    pub silent_corruptions: usize,
-    /// `error` over the chunks that neither failed nor are silently
-    /// corrupted; None when that is every chunk (then it equals `error`).
-    pub error_trusted: Option<ErrorSummary>,
+    /// Chunks that decoded without a failure but with a coefficient outside
+    /// the fitted range (FAST; the dropped-byte case returns U+FFFD and a
+    /// huge error, a carried-through value may be right). Included in `error`.
+    pub out_of_range_decodes: usize,
+    /// `error` over the chunks that neither failed nor decoded out of range;
+    /// None when that is every chunk (then it equals `error`).
+    pub error_in_range: Option<ErrorSummary>,
     pub robustness: Robustness,
     /// Per embodiment and filled slot, pooled over chunks and steps.
     pub per_dim: Vec<DimError>,
@@ -318,15 +323,13 @@ pub fn score(
     let tokens = Dist::of(&lens);
     let vocab = t.vocab_size();
     let failures = failed.iter().filter(|&&f| f).count();
-    let silent = tok.silent_corruptions(&codes)?;
-    let silent_count = silent
-        .as_ref()
-        .map_or(0, |v| v.iter().filter(|&&x| x).count());
-    let error_trusted = if failures + silent_count == 0 {
+    let oor = tok.out_of_range_decodes(&codes)?;
+    let oor_count = oor.as_ref().map_or(0, |v| v.iter().filter(|&&x| x).count());
+    let error_in_range = if failures + oor_count == 0 {
         None
     } else {
         let keep: Vec<usize> = (0..val.n)
-            .filter(|&i| !failed[i] && !silent.as_ref().is_some_and(|v| v[i]))
+            .filter(|&i| !failed[i] && !oor.as_ref().is_some_and(|v| v[i]))
             .collect();
         let mut sub = Vec::with_capacity(keep.len() * h * s);
         for &i in &keep {
@@ -355,8 +358,8 @@ pub fn score(
     for &i in &decoded {
         sub.extend_from_slice(&recon_bad[i * h * s..(i + 1) * h * s]);
     }
-    let silent_bad = tok.silent_corruptions(&bad)?;
-    let robust_silent = silent_bad.map_or(0, |v| decoded.iter().filter(|&&i| v[i]).count());
+    let oor_bad = tok.out_of_range_decodes(&bad)?;
+    let robust_oor = oor_bad.map_or(0, |v| decoded.iter().filter(|&&i| v[i]).count());
     let robust_error = if decoded.is_empty() {
         None
     } else {
@@ -374,13 +377,13 @@ pub fn score(
         error,
         decode_failures: failures,
         decode_failure_rate: failures as f64 / val.n.max(1) as f64,
-        silent_corruptions: silent_count,
-        error_trusted,
+        out_of_range_decodes: oor_count,
+        error_in_range,
         robustness: Robustness {
             corrupted: corrupted.len(),
             decoded: decoded.len(),
             decoded_fraction: decoded.len() as f64 / corrupted.len().max(1) as f64,
-            silent_corruptions: robust_silent,
+            out_of_range_decodes: robust_oor,
             error: robust_error,
         },
         per_dim,

@@ -107,11 +107,12 @@ pub fn render(report: &Report, timings: &Value, data_dir: &Path) -> String {
          over chunks; normalized units are the dataset's [-1, 1] (q01/q99) scaling, raw units are \
          denormalized with its `stats.json`. Failed decodes count with the chunk they produce \
          (FAST: all zeros). Robustness: one token per chunk replaced by a different random id \
-         (seeded); `decoded` is the fraction that still decode, MSE is over those. Silent \
-         corruptions are decodes the tokenizer reports as successful but that are known wrong \
-         (FAST: a coefficient outside the range seen in fit loses bytes in the byte-level BPE \
-         and returns as U+FFFD, i.e. 65533 + min); they are included in the MSE, and \
-         `trusted` is the MSE without them and without failed decodes.\n"
+         (seeded); `decoded` is the fraction that still decode, MSE is over those. Out-of-range \
+         decodes are FAST decodes reported as successful that contain a coefficient outside \
+         the range seen in fit: where the byte-level BPE dropped its bytes it comes back as \
+         U+FFFD (65533 + min, a huge error), otherwise the value may be right; they are \
+         included in the MSE, and `in range` is the MSE without them and without failed \
+         decodes.\n"
     );
     let _ = writeln!(
         m,
@@ -124,7 +125,7 @@ pub fn render(report: &Report, timings: &Value, data_dir: &Path) -> String {
     let _ = writeln!(m, "## Reconstruction (validation)\n");
     let _ = writeln!(
         m,
-        "| tokenizer | tokens/chunk | vocab | bits/chunk | MSE norm (mean) | MSE norm (median) | MSE raw (mean) | MSE raw (median) | max abs err (norm) | decode failures | silent corruptions | MSE norm (mean, trusted) | corrupted: decoded | corrupted: MSE norm |"
+        "| tokenizer | tokens/chunk | vocab | bits/chunk | MSE norm (mean) | MSE norm (median) | MSE raw (mean) | MSE raw (median) | max abs err (norm) | decode failures | out-of-range decodes | MSE norm (mean, in range) | corrupted: decoded | corrupted: MSE norm |"
     );
     let _ = writeln!(
         m,
@@ -148,8 +149,8 @@ pub fn render(report: &Report, timings: &Value, data_dir: &Path) -> String {
             g(e.max_abs_err_norm),
             r.decode_failures,
             100.0 * r.decode_failure_rate,
-            r.silent_corruptions,
-            r.error_trusted
+            r.out_of_range_decodes,
+            r.error_in_range
                 .as_ref()
                 .map(|x| g(x.mse_norm_mean))
                 .unwrap_or_else(|| g(e.mse_norm_mean)),

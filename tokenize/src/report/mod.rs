@@ -67,7 +67,7 @@ impl Scored for Fast {
     ) -> Result<(Vec<f32>, Vec<bool>), TokenizeError> {
         Fast::decode_detailed(self, codes)
     }
-    fn silent_corruptions(&self, codes: &[Vec<u32>]) -> Result<Option<Vec<bool>>, TokenizeError> {
+    fn out_of_range_decodes(&self, codes: &[Vec<u32>]) -> Result<Option<Vec<bool>>, TokenizeError> {
         Ok(Some(self.decode_checked(codes)?.out_of_range))
     }
 }

@@ -26,12 +26,6 @@ fn bridge() -> PathBuf {
 }
 const TFREC: &str = "bridge_dataset-train.tfrecord-00000-of-00001";
 
-fn python() -> PathBuf {
-    std::env::var_os("PIPELINE_PYTHON")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| repo().join(".venv/bin/python"))
-}
-
 fn writable(p: &Path) {
     let mut perm = std::fs::metadata(p).unwrap().permissions();
     #[allow(clippy::permissions_set_readonly_false)]

@@ -133,13 +133,6 @@ fn to_failure(e: IngestError) -> UnitFailure {
     e.to_failure()
 }
 
-fn remove_if_exists(p: &Path) -> Result<(), JobError> {
-    match std::fs::remove_file(p) {
-        Err(e) if e.kind() != std::io::ErrorKind::NotFound => Err(JobError::io(p, e)),
-        _ => Ok(()),
-    }
-}
-
 // ---------------------------------------------------------------- statistics
 
 pub struct StatsJob<'a> {
@@ -234,7 +227,7 @@ impl Job for StatsJob<'_> {
         if parts.exists() {
             std::fs::remove_dir_all(&parts).map_err(|e| JobError::io(&parts, e))?;
         }
-        remove_if_exists(&self.plan.out.join(STATS_FILE))
+        jobs::remove_if_exists(&self.plan.out.join(STATS_FILE))
     }
 }
 
@@ -423,7 +416,7 @@ impl Job for ChunkJob<'_> {
         Ok(())
     }
     fn clear_outputs(&self) -> Result<(), JobError> {
-        remove_if_exists(&self.plan.out.join(shards::MANIFEST_FILE))?;
+        jobs::remove_if_exists(&self.plan.out.join(shards::MANIFEST_FILE))?;
         Ok(shards::fsio::remove_shards_with_prefix(
             &self.plan.out,
             "u",

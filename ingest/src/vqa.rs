@@ -643,13 +643,6 @@ fn file_name(p: &Path) -> String {
         .unwrap_or_else(|| p.display().to_string())
 }
 
-fn remove_if_exists(p: &Path) -> Result<(), JobError> {
-    match std::fs::remove_file(p) {
-        Err(e) if e.kind() != std::io::ErrorKind::NotFound => Err(JobError::io(p, e)),
-        _ => Ok(()),
-    }
-}
-
 impl Job for VqaJob {
     fn kind(&self) -> &str {
         "ingest.vqa"
@@ -837,7 +830,7 @@ impl Job for VqaJob {
         Ok(())
     }
     fn clear_outputs(&self) -> Result<(), JobError> {
-        remove_if_exists(&self.out.join(shards::MANIFEST_FILE))?;
+        jobs::remove_if_exists(&self.out.join(shards::MANIFEST_FILE))?;
         Ok(shards::fsio::remove_shards_with_prefix(&self.out, "u")?)
     }
 }

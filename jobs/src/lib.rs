@@ -28,7 +28,7 @@ pub use slurm::{SlurmExecutor, SlurmOptions};
 pub use state::{status, stored_config, ErrorRecord, JobReport, JobStatus, UnitRecord, JOB_FILE};
 pub use worker::{ExternalExecutor, WorkerCommand, WorkerExecutor, WorkerPlan};
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
@@ -185,6 +185,14 @@ pub fn provenance(
 }
 
 /// xxh3 of the canonical JSON of a config.
+/// Remove a file a job may or may not have written; absence is success.
+pub fn remove_if_exists(p: &Path) -> Result<(), JobError> {
+    match std::fs::remove_file(p) {
+        Err(e) if e.kind() != std::io::ErrorKind::NotFound => Err(JobError::io(p, e)),
+        _ => Ok(()),
+    }
+}
+
 pub fn config_hash(config: &serde_json::Value) -> String {
     shards::xxh3_hex(&serde_json::to_vec(config).expect("config serializes"))
 }

@@ -130,18 +130,10 @@ impl JobDir {
         write_json(&self.unit_file(FAILED_DIR, rec.unit), rec)
     }
     pub fn clear_failed(&self, unit: u32) -> Result<(), JobError> {
-        let p = self.unit_file(FAILED_DIR, unit);
-        match fs::remove_file(&p) {
-            Err(e) if e.kind() != std::io::ErrorKind::NotFound => Err(JobError::io(&p, e)),
-            _ => Ok(()),
-        }
+        crate::remove_if_exists(&self.unit_file(FAILED_DIR, unit))
     }
     pub fn remove_done(&self, unit: u32) -> Result<(), JobError> {
-        let p = self.unit_file(DONE_DIR, unit);
-        match fs::remove_file(&p) {
-            Err(e) if e.kind() != std::io::ErrorKind::NotFound => Err(JobError::io(&p, e)),
-            _ => Ok(()),
-        }
+        crate::remove_if_exists(&self.unit_file(DONE_DIR, unit))
     }
     /// Drop all progress (used by `--force`).
     pub fn reset(&self) -> Result<(), JobError> {

@@ -299,13 +299,6 @@ impl<'a> MixJob<'a> {
     }
 }
 
-fn remove_if_exists(p: &Path) -> Result<(), JobError> {
-    match std::fs::remove_file(p) {
-        Err(e) if e.kind() != std::io::ErrorKind::NotFound => Err(JobError::io(p, e)),
-        _ => Ok(()),
-    }
-}
-
 impl Job for MixJob<'_> {
     fn kind(&self) -> &str {
         "mix.stream"
@@ -435,7 +428,7 @@ impl Job for MixJob<'_> {
         Ok(())
     }
     fn clear_outputs(&self) -> Result<(), JobError> {
-        remove_if_exists(&self.out.join(shards::MANIFEST_FILE))?;
+        jobs::remove_if_exists(&self.out.join(shards::MANIFEST_FILE))?;
         Ok(shards::fsio::remove_shards_with_prefix(&self.out, "u")?)
     }
 }

@@ -9,8 +9,7 @@
 //! clear "bad checkpoint" error instead of a resume from inconsistent state.
 
 use std::collections::{BTreeMap, HashMap};
-use std::io::Write;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use candle_core::{Device, Tensor};
 use serde::{Deserialize, Serialize};
@@ -58,27 +57,10 @@ pub(crate) fn hex64(v: u64) -> String {
     format!("{v:016x}")
 }
 
-/// Writes `bytes` to `path` via `path.tmp` + fsync + rename + directory fsync.
+/// Writes `bytes` to `path` via `path.tmp` + fsync + rename + directory
+/// fsync: the one crash-safe publish every stage uses (with its crash points).
 pub(crate) fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), TokenizeError> {
-    let mut tmp = path.as_os_str().to_owned();
-    tmp.push(".tmp");
-    let tmp = PathBuf::from(tmp);
-    {
-        let mut f = std::fs::File::create(&tmp).map_err(|e| io_err(&tmp, e))?;
-        f.write_all(bytes).map_err(|e| io_err(&tmp, e))?;
-        f.sync_all().map_err(|e| io_err(&tmp, e))?;
-    }
-    shards::crash::point("atomic.before_rename");
-    std::fs::rename(&tmp, path).map_err(|e| io_err(path, e))?;
-    shards::crash::point("atomic.after_rename");
-    if let Some(dir) = path.parent() {
-        // Make the rename itself durable (best effort where directories
-        // cannot be opened, e.g. some non-Unix platforms).
-        if let Ok(d) = std::fs::File::open(dir) {
-            let _ = d.sync_all();
-        }
-    }
-    Ok(())
+    Ok(shards::fsio::write_atomic(path, bytes)?)
 }
 
 /// safetensors bytes of named tensors (sorted by name; deterministic).

@@ -376,13 +376,6 @@ impl<'a> CodesJob<'a> {
     }
 }
 
-fn remove_if_exists(p: &Path) -> Result<(), JobError> {
-    match std::fs::remove_file(p) {
-        Err(e) if e.kind() != std::io::ErrorKind::NotFound => Err(JobError::io(p, e)),
-        _ => Ok(()),
-    }
-}
-
 impl Job for CodesJob<'_> {
     fn kind(&self) -> &str {
         "tokenize.codes"
@@ -486,8 +479,8 @@ impl Job for CodesJob<'_> {
         Ok(())
     }
     fn clear_outputs(&self) -> Result<(), JobError> {
-        remove_if_exists(&self.out.join(shards::MANIFEST_FILE))?;
-        remove_if_exists(&self.out.join(ingest::STATS_FILE))?;
+        jobs::remove_if_exists(&self.out.join(shards::MANIFEST_FILE))?;
+        jobs::remove_if_exists(&self.out.join(ingest::STATS_FILE))?;
         Ok(shards::fsio::remove_shards_with_prefix(&self.out, "u")?)
     }
 }

@@ -133,6 +133,15 @@ RUNS.update({
                         {**S3, **LONG, "model.query_from_chunk": True, "model.kind": "vq"}),
 })
 
+# The 20k-step curve of the chosen recipe, validated every 2,000,
+# its lr schedule spanning the 20,000 steps. Resumable: rerunning the same
+# command continues from the last checkpoint.
+XL = {"train.steps": 20000, "validate_every": 2000, "checkpoint_every": 1000}
+RUNS.update({
+    "xl-s3-flat": ("s3-flat trained for 20,000 steps",
+                   {**S3, **XL, "model.query_from_chunk": True}),
+})
+
 
 def set_dotted(cfg, key, value):
     *path, last = key.split(".")

@@ -71,6 +71,10 @@ enum Cmd {
     Mix(mix_cmd::MixArgs),
     /// Print the resume cursor of a stage at a step.
     MixCursor(mix_cmd::CursorArgs),
+    /// Tokenize a stage's samples with the VLM's tokenizer and pack them
+    /// into sequences of at most `[pack] max_len` tokens (input_ids,
+    /// labels, position_ids, sample boundaries), per rank and step.
+    Pack(mix_cmd::PackArgs),
     /// Write the VLM's tokenizer.json with the stream's action tokens added
     /// at the mix config's ids (refused if they collide with the base).
     VlmTokenizer(mix_cmd::VlmTokenizerArgs),
@@ -401,6 +405,7 @@ fn main() -> ExitCode {
         Cmd::Report { cmd } => report_cmd::cmd_report(cmd),
         Cmd::Mix(a) => mix_cmd::cmd_mix(a),
         Cmd::MixCursor(a) => mix_cmd::cmd_mix_cursor(a),
+        Cmd::Pack(a) => mix_cmd::cmd_pack(a),
         Cmd::VlmTokenizer(a) => mix_cmd::cmd_vlm_tokenizer(a),
         Cmd::MakeEmbodiedVqa(a) => mix_cmd::cmd_make_embodied_vqa(a),
         Cmd::Eval { cmd } => eval_cmd::cmd_eval(cmd),

@@ -28,6 +28,21 @@ pub struct MixArgs {
 }
 
 #[derive(Args)]
+pub struct PackArgs {
+    /// Stage id (a `[[stage]]` of the config).
+    #[arg(long)]
+    stage: u32,
+    /// Mix config with `[pack]` and `[tokens.vlm]`; see configs/mix-paper.toml.
+    #[arg(long)]
+    config: PathBuf,
+    /// Output dataset directory (kind `packed_sequences`).
+    #[arg(long)]
+    out: PathBuf,
+    #[command(flatten)]
+    run: crate::RunArgs,
+}
+
+#[derive(Args)]
 pub struct CursorArgs {
     #[arg(long)]
     stage: u32,
@@ -138,6 +153,33 @@ pub fn cmd_mix(a: &MixArgs) -> Result<ExitCode> {
             println!("  step {s}: {}", parts.join(" "));
         }
         println!("  manifest: {}", out.join(shards::MANIFEST_FILE).display());
+    }
+    Ok(crate::exit_for(std::iter::once(&r)))
+}
+
+pub fn cmd_pack(a: &PackArgs) -> Result<ExitCode> {
+    let (cfg, mx) = open(&a.config, a.stage)?;
+    let (exec, opts) = crate::run_options(&a.run)?;
+    let r = mixer::write_packed(&mx, &cfg, &a.out, &exec, &opts)?;
+    crate::print_report(&r);
+    if r.committed {
+        let o = <records::PackAttrs as records::KindAttrs>::open(&a.out)?;
+        let p = &o.attrs;
+        println!(
+            "stage {}: {} samples -> {} sequences of <= {} tokens over {} rank(s): {} tokens, padding {:.2}% (labels: {})",
+            p.stage,
+            p.samples,
+            p.packs,
+            p.max_len,
+            p.world_size,
+            p.tokens,
+            100.0 * p.padding_fraction,
+            p.labels
+        );
+        println!(
+            "  manifest: {}",
+            a.out.join(shards::MANIFEST_FILE).display()
+        );
     }
     Ok(crate::exit_for(std::iter::once(&r)))
 }

@@ -18,7 +18,7 @@ fn mix_config(dir: &Path, offset: u64, count: u64) -> PathBuf {
     let text = std::fs::read_to_string(repo().join("configs/mix-paper.toml")).unwrap();
     let text = text
         .replace(
-            "action_offset = 151665",
+            "action_offset = 151669",
             &format!("action_offset = {offset}"),
         )
         .replace("action_count = 4096", &format!("action_count = {count}"));

@@ -27,6 +27,9 @@ pub struct MixConfig {
     pub tokens: TokenConfig,
     #[serde(default)]
     pub shards: shards::ShardLimits,
+    /// `pipeline pack`: token ids packed to a sequence length.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub pack: Option<PackConfig>,
     pub sources: Vec<SourceDef>,
     pub stage: Vec<StageConfig>,
 }
@@ -50,6 +53,69 @@ pub struct TokenConfig {
     pub image_tokens: u64,
     /// Estimated characters per text token: tokens = ceil(chars / this).
     pub chars_per_token: u64,
+    /// Exact counts with the VLM's own tokenizer and chat layout; without
+    /// it, the estimate above.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub vlm: Option<VlmConfig>,
+}
+
+/// The VLM whose tokens the stream counts (chat.rs says how).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct VlmConfig {
+    /// The model's Hugging Face `tokenizer.json`, without action tokens:
+    /// `<act_N>` are added at `action_offset` the way `pipeline
+    /// vlm-tokenizer` writes them. Identified by its xxh3 in the stream,
+    /// so the path itself is not part of it.
+    #[serde(skip_serializing)]
+    pub tokenizer: PathBuf,
+    /// The chat layout; `qwen-vl` (ChatML with vision pads) is the one.
+    pub template: ChatTemplate,
+    /// System prompt rendered before every sample ("" for none).
+    #[serde(default)]
+    pub system: String,
+    /// The processor's image resize rule.
+    #[serde(default)]
+    pub vision: crate::chat::VisionRule,
+}
+
+/// How `pipeline pack` lays a stage's samples into sequences.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PackConfig {
+    /// Tokens per packed sequence at most; a longer sample is an error.
+    pub max_len: u64,
+    /// Ranks the global batch is split over; each rank's slots of a step
+    /// are packed on their own, so a rank reads only its rows.
+    #[serde(default = "one")]
+    pub world_size: u64,
+    /// Which tokens carry loss.
+    #[serde(default)]
+    pub labels: LabelRule,
+}
+
+fn one() -> u64 {
+    1
+}
+
+/// Which tokens of a packed sequence are trained on.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum LabelRule {
+    /// Each assistant turn's content and its `<|im_end|>`.
+    #[default]
+    Assistant,
+    /// Only the action tokens.
+    Actions,
+    /// Every token.
+    All,
+}
+
+/// Chat layouts the stream can count.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub enum ChatTemplate {
+    #[serde(rename = "qwen-vl")]
+    QwenVl,
 }
 
 impl Default for TokenConfig {
@@ -61,6 +127,7 @@ impl Default for TokenConfig {
             render_text: true,
             image_tokens: 256,
             chars_per_token: 4,
+            vlm: None,
         }
     }
 }
@@ -71,6 +138,14 @@ impl Default for TokenConfig {
 pub struct SourceDef {
     pub id: String,
     pub path: PathBuf,
+    /// Folder the records' image paths resolve against (the `data_root`
+    /// of `ingest-vqa`); exact token counts read each image's size there.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub image_root: Option<PathBuf>,
+    /// `[height, width]` of the video frames the samples refer to, for
+    /// exact token counts.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub frame_size: Option<[u64; 2]>,
 }
 
 /// Whether weights share out samples or tokens.
@@ -250,6 +325,12 @@ impl MixConfig {
         }
         for s in &mut cfg.sources {
             fix(&mut s.path);
+            if let Some(r) = s.image_root.as_mut() {
+                fix(r);
+            }
+        }
+        if let Some(v) = cfg.tokens.vlm.as_mut() {
+            fix(&mut v.tokenizer);
         }
         cfg.validate()?;
         Ok(cfg)
@@ -276,6 +357,25 @@ impl MixConfig {
         }
         if self.tokens.action_count == 0 {
             return Err(MixError::config("tokens.action_count", "must be >= 1"));
+        }
+        if let Some(v) = &self.tokens.vlm {
+            v.vision
+                .validate()
+                .map_err(|r| MixError::config("tokens.vlm.vision", r))?;
+        }
+        if let Some(p) = &self.pack {
+            if p.max_len == 0 {
+                return Err(MixError::config("pack.max_len", "must be >= 1"));
+            }
+            if p.world_size == 0 || !self.global_batch.is_multiple_of(p.world_size) {
+                return Err(MixError::config(
+                    "pack.world_size",
+                    format!(
+                        "{} must be >= 1 and divide global_batch {}",
+                        p.world_size, self.global_batch
+                    ),
+                ));
+            }
         }
         self.shards
             .validate()

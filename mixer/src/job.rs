@@ -20,6 +20,7 @@ use serde::{Deserialize, Serialize};
 use serde_json::{json, Value};
 use shards::{InputFile, RecordKind, ShardLimits, WrittenShard};
 
+use crate::config::TokenConfig;
 use crate::stream::{Mixer, Sample, CURSOR_FORMAT, CURSOR_VERSION};
 use crate::MixError;
 
@@ -41,6 +42,21 @@ pub fn samples_batch(samples: &[Sample], plan_only: bool) -> RecordBatch {
         })
         .collect();
     mixed_batch(&rows, plan_only)
+}
+
+/// The sources' manifests, for provenance (sorted by path).
+pub(crate) fn source_inputs(mixer: &Mixer) -> Result<Vec<InputFile>, MixError> {
+    let mut inputs = Vec::new();
+    for s in mixer.sources() {
+        let (bytes, xxh3) = shards::fsio::file_xxh3(&s.path.join(shards::MANIFEST_FILE))?;
+        inputs.push(InputFile {
+            path: format!("{}/{}", s.id, shards::MANIFEST_FILE),
+            bytes,
+            xxh3,
+        });
+    }
+    inputs.sort_by(|a, b| a.path.cmp(&b.path));
+    Ok(inputs)
 }
 
 /// Settings of a stream write that do not change the stream itself.
@@ -89,16 +105,7 @@ impl<'a> MixJob<'a> {
                 mixer.steps()
             )));
         }
-        let mut inputs = Vec::new();
-        for s in mixer.sources() {
-            let (bytes, xxh3) = shards::fsio::file_xxh3(&s.path.join(shards::MANIFEST_FILE))?;
-            inputs.push(InputFile {
-                path: format!("{}/{}", s.id, shards::MANIFEST_FILE),
-                bytes,
-                xxh3,
-            });
-        }
-        inputs.sort_by(|a, b| a.path.cmp(&b.path));
+        let inputs = source_inputs(mixer)?;
         Ok(MixJob {
             mixer,
             out: out.to_path_buf(),
@@ -138,6 +145,25 @@ impl<'a> MixJob<'a> {
             s = e;
         }
         Ok((w.finish()?, rows))
+    }
+
+    /// How `tokens` was counted (FORMAT.md, `mixed_samples`).
+    fn token_rule(&self, t: &TokenConfig) -> Value {
+        match (&t.vlm, self.mixer.description().get("vlm")) {
+            (Some(v), Some(d)) => json!({
+                "rule": "exact",
+                "tokenizer_xxh3": d["tokenizer_xxh3"],
+                "template": v.template,
+                "system": v.system,
+                "vision": v.vision,
+                "action": if t.render_text { "<act_N> tokens in the assistant turn" } else { "code_len ids after the rendered text" },
+            }),
+            _ => json!({
+                "text": format!("ceil(chars / {})", t.chars_per_token),
+                "image_tokens": t.image_tokens,
+                "action": "code_len per action sample",
+            }),
+        }
     }
 
     fn token_mapping(&self) -> Value {
@@ -252,11 +278,7 @@ impl Job for MixJob<'_> {
             sources,
             quotas: mx.quota_summary(),
             token_mapping: self.token_mapping(),
-            token_rule: json!({
-                "text": format!("ceil(chars / {})", t.chars_per_token),
-                "image_tokens": t.image_tokens,
-                "action": "code_len per action sample",
-            }),
+            token_rule: self.token_rule(t),
             cursor: json!({
                 "format": CURSOR_FORMAT,
                 "version": CURSOR_VERSION,

@@ -12,18 +12,26 @@
 //! it over ranks and data-loader workers need. Writing the stream is a job
 //! ([`write_stream`]) so it resumes and parallelizes like every other stage.
 
+pub mod chat;
 mod config;
 mod error;
 mod job;
+mod pack;
 pub mod quota;
 mod source;
 mod stream;
 mod vocab;
 
-pub use config::{MixConfig, Rule, SourceDef, StageConfig, StageSource, TokenConfig, WeightBy};
+pub use config::{
+    ChatTemplate, LabelRule, MixConfig, PackConfig, Rule, SourceDef, StageConfig, StageSource,
+    TokenConfig, VlmConfig, WeightBy,
+};
 pub use error::MixError;
 pub use job::{samples_batch, write_stream, MixJob, WriteOptions, MIX_JOB_DIR};
+pub use pack::{write_packed, PackJob, IGNORE_INDEX, PACK_JOB_DIR};
 pub use records::perm;
-pub use source::{load_source, render_actions, ActionInfo, LoadedSource};
+pub use source::{
+    load_counted, load_source, render_actions, ActionInfo, ImageTokens, LoadedSource, VlmCounter,
+};
 pub use stream::{Cursor, Mixer, Sample, Slot, SourcePlan, CURSOR_FORMAT, CURSOR_VERSION};
-pub use vocab::{action_token, export_action_vocab, ActionVocab};
+pub use vocab::{action_token, export_action_vocab, with_action_tokens, ActionVocab};

@@ -15,7 +15,8 @@ pub use records::{Observation, SampleBody};
 use serde::Serialize;
 use shards::{OpenOptions, RecordKind, ShardDataset};
 
-use crate::config::TokenConfig;
+use crate::chat::{self, ChatEncoder, VisionRule};
+use crate::config::{SourceDef, TokenConfig, VlmConfig};
 use crate::MixError;
 
 /// Kind-specific facts of a source.
@@ -53,6 +54,144 @@ impl LoadedSource {
 
 pub(crate) fn text_tokens(chars: usize, cfg: &TokenConfig) -> u64 {
     (chars as u64).div_ceil(cfg.chars_per_token)
+}
+
+/// Exact token counts: the VLM's tokenizer (with the action tokens added)
+/// and its chat layout, loaded once per mix.
+pub struct VlmCounter {
+    encoder: ChatEncoder,
+    system: String,
+    vision: VisionRule,
+    render_text: bool,
+    /// xxh3 of the base `tokenizer.json`.
+    pub tokenizer_xxh3: String,
+}
+
+impl VlmCounter {
+    pub fn open(v: &VlmConfig, tokens: &TokenConfig) -> Result<Self, MixError> {
+        let t = crate::vocab::with_action_tokens(
+            &v.tokenizer,
+            tokens.action_offset,
+            tokens.action_count,
+        )?;
+        let encoder = ChatEncoder::new(t).map_err(|reason| MixError::ConfigFile {
+            path: v.tokenizer.clone(),
+            reason,
+        })?;
+        let (_, tokenizer_xxh3) = shards::fsio::file_xxh3(&v.tokenizer)?;
+        Ok(VlmCounter {
+            encoder,
+            system: v.system.clone(),
+            vision: v.vision,
+            render_text: tokens.render_text,
+            tokenizer_xxh3,
+        })
+    }
+
+    pub fn vision(&self) -> VisionRule {
+        self.vision
+    }
+
+    pub fn encoder(&self) -> &ChatEncoder {
+        &self.encoder
+    }
+
+    /// The sample as the VLM reads it (`image_tokens` per observation).
+    pub fn render(&self, s: &SampleBody, image_tokens: &[u64]) -> Result<chat::Rendered, String> {
+        chat::render(Some(&self.system), &s.conversation, image_tokens)
+    }
+
+    /// Action ids that sit outside the rendered text (none when the
+    /// assistant turn carries them as `<act_N>`).
+    pub fn extra_ids<'a>(&self, s: &'a SampleBody) -> &'a [u32] {
+        if self.render_text {
+            &[]
+        } else {
+            &s.action_ids
+        }
+    }
+
+    /// Sets every sample's `tokens` to its exact count.
+    fn count_all(&self, src: &mut LoadedSource, def: &SourceDef) -> Result<(), MixError> {
+        let mut images = ImageTokens::new(def, self.vision);
+        for (row, s) in src.samples.iter_mut().enumerate() {
+            let record = |reason: String| MixError::Record {
+                source_id: def.id.clone(),
+                path: def.path.clone(),
+                row: row as u64,
+                reason,
+            };
+            let per: Vec<u64> = s
+                .observations
+                .iter()
+                .map(|o| images.of(o))
+                .collect::<Result<_, _>>()
+                .map_err(record)?;
+            let r = self.render(s, &per).map_err(record)?;
+            s.tokens = self.encoder.count(&r).map_err(record)? + self.extra_ids(s).len() as u64;
+        }
+        Ok(())
+    }
+}
+
+/// Vision tokens per observation, image sizes read once per file.
+pub struct ImageTokens<'a> {
+    def: &'a SourceDef,
+    rule: VisionRule,
+    seen: std::collections::HashMap<String, u64>,
+}
+
+impl<'a> ImageTokens<'a> {
+    pub fn new(def: &'a SourceDef, rule: VisionRule) -> Self {
+        ImageTokens {
+            def,
+            rule,
+            seen: Default::default(),
+        }
+    }
+
+    pub fn of(&mut self, o: &Observation) -> Result<u64, String> {
+        if o.kind == "video_frame" {
+            let [h, w] = self.def.frame_size.ok_or_else(|| {
+                format!(
+                    "samples refer to video frames: set sources.{}.frame_size = [height, width] for exact token counts",
+                    self.def.id
+                )
+            })?;
+            return self.rule.image_tokens(h, w);
+        }
+        if let Some(&n) = self.seen.get(&o.path) {
+            return Ok(n);
+        }
+        let root = self.def.image_root.as_ref().ok_or_else(|| {
+            format!(
+                "samples refer to image files: set sources.{}.image_root (the ingest-vqa data_root) for exact token counts",
+                self.def.id
+            )
+        })?;
+        let file = root.join(&o.path);
+        let size = imagesize::size(&file)
+            .map_err(|e| format!("image {}: cannot read its size: {e}", file.display()))?;
+        let n = self
+            .rule
+            .image_tokens(size.height as u64, size.width as u64)
+            .map_err(|e| format!("image {}: {e}", file.display()))?;
+        self.seen.insert(o.path.clone(), n);
+        Ok(n)
+    }
+}
+
+/// Opens source `def` and, with a counter, counts its tokens exactly.
+pub fn load_counted(
+    def: &SourceDef,
+    tokens: &TokenConfig,
+    counter: Option<&VlmCounter>,
+) -> Result<LoadedSource, MixError> {
+    let mut src = load_source(&def.id, &def.path, tokens)?;
+    if let Some(c) = counter {
+        c.count_all(&mut src, def)?;
+    }
+    Ok(src)
 }
 
 /// Opens `path` as source `id`: checksums every shard, refuses empty

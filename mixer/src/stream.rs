@@ -16,7 +16,7 @@ use serde_json::{json, Value};
 
 use crate::config::{MixConfig, Rule, StageConfig, TokenConfig, WeightBy};
 use crate::quota::{batch_layout, largest_remainder, QuotaTable, ONE};
-use crate::source::{load_source, LoadedSource, SampleBody};
+use crate::source::{load_counted, LoadedSource, SampleBody, VlmCounter};
 use crate::MixError;
 use records::perm::{epoch_key, FeistelPermutation};
 
@@ -103,10 +103,14 @@ impl Mixer {
     /// Loads (and checksums) the stage's sources, then plans the stream.
     pub fn open(cfg: &MixConfig, stage: u32) -> Result<Self, MixError> {
         let st = cfg.stage(stage)?;
+        let counter = match &cfg.tokens.vlm {
+            Some(v) => Some(VlmCounter::open(v, &cfg.tokens)?),
+            None => None,
+        };
         let mut loaded = Vec::new();
         for s in &st.sources {
             let def = cfg.source_def(&s.source);
-            loaded.push(Arc::new(load_source(&def.id, &def.path, &cfg.tokens)?));
+            loaded.push(Arc::new(load_counted(def, &cfg.tokens, counter.as_ref())?));
         }
         Self::with_sources(cfg, stage, loaded)
     }
@@ -279,7 +283,7 @@ impl Mixer {
             })
             .collect();
         let seed = st.seed.unwrap_or(cfg.seed);
-        let description = stream_description(cfg, st, seed, steps, &sources);
+        let description = stream_description(cfg, st, seed, steps, &sources)?;
         let config_hash = jobs::config_hash(&description);
         Ok(Mixer {
             stage,
@@ -542,8 +546,8 @@ fn stream_description(
     seed: u64,
     steps: u64,
     sources: &[Arc<LoadedSource>],
-) -> Value {
-    json!({
+) -> Result<Value, MixError> {
+    let mut d = json!({
         "stage": st,
         "seed": seed,
         "global_batch": cfg.global_batch,
@@ -556,7 +560,18 @@ fn stream_description(
             "rows": s.len(),
         })).collect::<Vec<_>>(),
         "schedule": "vla-mix-schedule-1",
-    })
+    });
+    // Exact counts steer token weighting: the stream names the tokenizer
+    // by content and each source's total, so a change of either is a new
+    // stream.
+    if let Some(v) = &cfg.tokens.vlm {
+        let (_, xxh3) = shards::fsio::file_xxh3(&v.tokenizer)?;
+        d["vlm"] = json!({
+            "tokenizer_xxh3": xxh3,
+            "source_tokens": sources.iter().map(|s| s.samples.iter().map(|x| x.tokens).sum::<u64>()).collect::<Vec<_>>(),
+        });
+    }
+    Ok(d)
 }
 
 #[cfg(test)]

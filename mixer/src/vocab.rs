@@ -43,13 +43,9 @@ fn first_free_id(t: &Tokenizer) -> u64 {
         .unwrap_or(0)
 }
 
-/// Writes `base` plus the action tokens at `offset..offset + count` to `out`.
-pub fn export_action_vocab(
-    base: &Path,
-    offset: u64,
-    count: u64,
-    out: &Path,
-) -> Result<ActionVocab, MixError> {
+/// `base` with the action tokens at `offset..offset + count`: refuses an
+/// offset on a used id, a gap before it, or a base that already has them.
+pub fn with_action_tokens(base: &Path, offset: u64, count: u64) -> Result<Tokenizer, MixError> {
     let mut t = load(base)?;
     let free = first_free_id(&t);
     let refuse = |reason: String| MixError::Config {
@@ -87,10 +83,25 @@ pub fn export_action_vocab(
             return Err(refuse(format!("{} landed on id {id:?}", action_token(c))));
         }
     }
-    let text = t.to_string(false).map_err(|e| refuse(e.to_string()))?;
+    Ok(t)
+}
+
+/// Writes `base` plus the action tokens at `offset..offset + count` to `out`.
+pub fn export_action_vocab(
+    base: &Path,
+    offset: u64,
+    count: u64,
+    out: &Path,
+) -> Result<ActionVocab, MixError> {
+    let base_ids = first_free_id(&load(base)?);
+    let t = with_action_tokens(base, offset, count)?;
+    let text = t.to_string(false).map_err(|e| MixError::ConfigFile {
+        path: out.to_path_buf(),
+        reason: e.to_string(),
+    })?;
     shards::fsio::write_atomic(out, text.as_bytes())?;
     Ok(ActionVocab {
-        base_ids: free,
+        base_ids,
         offset,
         count,
     })

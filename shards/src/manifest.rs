@@ -26,6 +26,9 @@ pub enum RecordKind {
     DecodedActions,
     Vqa,
     MixedSamples,
+    /// A stream's samples tokenized and packed to a sequence length
+    /// (`pipeline pack`).
+    PackedSequences,
 }
 
 impl std::fmt::Display for RecordKind {
@@ -36,6 +39,7 @@ impl std::fmt::Display for RecordKind {
             RecordKind::DecodedActions => "decoded_actions",
             RecordKind::Vqa => "vqa",
             RecordKind::MixedSamples => "mixed_samples",
+            RecordKind::PackedSequences => "packed_sequences",
         };
         f.write_str(s)
     }

@@ -1,0 +1,317 @@
+//! A stage's samples as token ids, packed into sequences of at most
+//! `max_len` tokens (`packed_sequences`, job `mix.pack`).
+//!
+//! The trainer should spend its tokens on data, not on padding, and should
+//! not tokenize on the GPU hosts. Packing is a pure function of the stream
+//! position like the stream itself: each rank's slots of one step are
+//! packed on their own, in slot order, next-fit (a sample opens a new
+//! sequence when it does not fit the open one). So a rank reads only its
+//! rows, resuming at step k is reading from step k, and units are step
+//! ranges whose bytes do not depend on workers or interruptions. A sample
+//! is never split: its image pads must stay with their image.
+
+use std::path::{Path, PathBuf};
+
+use arrow_schema::SchemaRef;
+use jobs::{
+    ErrorRecord, Executor, Job, JobError, JobReport, RunOptions, UnitContext, UnitFailure,
+    UnitOutput, UnitRecord, UnitSpec,
+};
+use records::packed::{packed_batch, packed_schema, PackAttrs, PackedRow, PACK_FORMAT_VERSION};
+use records::KindAttrs;
+use serde::{Deserialize, Serialize};
+use serde_json::{json, Value};
+use shards::{InputFile, RecordKind, WrittenShard};
+
+use crate::config::{LabelRule, MixConfig, PackConfig};
+use crate::source::{ImageTokens, VlmCounter};
+use crate::stream::{Mixer, Sample};
+use crate::MixError;
+
+/// Job folder of the pack job inside the output dataset.
+pub const PACK_JOB_DIR: &str = "pack";
+/// Label of tokens without loss (PyTorch's cross-entropy default).
+pub const IGNORE_INDEX: i32 = -100;
+
+#[derive(Debug, Serialize, Deserialize)]
+struct UnitPayload {
+    start: u64,
+    end: u64,
+}
+
+#[derive(Debug, Default, Serialize, Deserialize)]
+struct UnitData {
+    shards: Vec<WrittenShard>,
+    packs: u64,
+    samples: u64,
+    tokens: u64,
+}
+
+/// The `mix.pack` job.
+pub struct PackJob<'a> {
+    mixer: &'a Mixer,
+    cfg: &'a MixConfig,
+    pack: PackConfig,
+    counter: VlmCounter,
+    out: PathBuf,
+    schema: SchemaRef,
+    inputs: Vec<InputFile>,
+}
+
+impl<'a> PackJob<'a> {
+    /// `cfg` must carry `[pack]` and `[tokens.vlm]` with `render_text`.
+    pub fn new(mixer: &'a Mixer, cfg: &'a MixConfig, out: &Path) -> Result<Self, MixError> {
+        let pack = cfg.pack.clone().ok_or_else(|| {
+            MixError::config("pack", "add a [pack] table (max_len = ...) to pack a stage")
+        })?;
+        let vlm = cfg.tokens.vlm.as_ref().ok_or_else(|| {
+            MixError::config(
+                "tokens.vlm",
+                "packing tokenizes: add [tokens.vlm] with the model's tokenizer",
+            )
+        })?;
+        if !cfg.tokens.render_text {
+            return Err(MixError::config(
+                "tokens.render_text",
+                "packing places the action tokens in the assistant turn: set it to true",
+            ));
+        }
+        mixer.check_world(0, pack.world_size)?;
+        Ok(PackJob {
+            mixer,
+            cfg,
+            pack,
+            counter: VlmCounter::open(vlm, &cfg.tokens)?,
+            out: out.to_path_buf(),
+            schema: packed_schema(),
+            inputs: crate::job::source_inputs(mixer)?,
+        })
+    }
+
+    fn images(&self) -> Vec<ImageTokens<'_>> {
+        self.mixer
+            .sources()
+            .iter()
+            .map(|s| ImageTokens::new(self.cfg.source_def(&s.id), self.counter.vision()))
+            .collect()
+    }
+
+    /// Ids and labels of one sample, checked against the stream's count.
+    fn encode(&self, s: &Sample, images: &mut ImageTokens) -> Result<(Vec<u32>, Vec<i32>), String> {
+        let per: Vec<u64> = s
+            .body
+            .observations
+            .iter()
+            .map(|o| images.of(o))
+            .collect::<Result<_, _>>()?;
+        let r = self.counter.render(s.body, &per)?;
+        let e = self.counter.encoder().encode(&r)?;
+        if e.ids.len() as u64 != s.body.tokens {
+            return Err(format!(
+                "encodes to {} tokens where the stream counted {}",
+                e.ids.len(),
+                s.body.tokens
+            ));
+        }
+        let t = &self.cfg.tokens;
+        let action =
+            |id: u32| (t.action_offset..t.action_offset + t.action_count).contains(&(id as u64));
+        let labels = e
+            .ids
+            .iter()
+            .zip(&e.train)
+            .map(|(&id, &train)| {
+                let keep = match self.pack.labels {
+                    LabelRule::Assistant => train,
+                    LabelRule::Actions => action(id),
+                    LabelRule::All => true,
+                };
+                if keep {
+                    id as i32
+                } else {
+                    IGNORE_INDEX
+                }
+            })
+            .collect();
+        Ok((e.ids, labels))
+    }
+
+    /// The packed sequences of one rank at one step.
+    fn pack_rank(
+        &self,
+        step: u64,
+        rank: u64,
+        slots: &[crate::Slot],
+        images: &mut [ImageTokens],
+    ) -> Result<Vec<PackedRow>, MixError> {
+        let max = self.pack.max_len as usize;
+        let mut packs: Vec<PackedRow> = Vec::new();
+        for &at in slots {
+            let s = self.mixer.sample(at);
+            let record = |reason: String| MixError::Record {
+                source_id: s.source_id.to_string(),
+                path: self.mixer.sources()[at.source].path.clone(),
+                row: at.row,
+                reason: format!("stream sample {} ({}): {reason}", at.index, s.body.id),
+            };
+            let (ids, labels) = self.encode(&s, &mut images[at.source]).map_err(record)?;
+            let n = ids.len();
+            if n > max {
+                return Err(record(format!(
+                    "{n} tokens do not fit pack.max_len {max}; raise max_len"
+                )));
+            }
+            if packs.last().is_none_or(|p| p.input_ids.len() + n > max) {
+                packs.push(PackedRow {
+                    step,
+                    rank: rank as u32,
+                    pack: packs.len() as u32,
+                    ..Default::default()
+                });
+            }
+            let p = packs.last_mut().expect("just pushed");
+            p.input_ids.extend(ids);
+            p.labels.extend(labels);
+            p.position_ids.extend(0..n as u32);
+            p.seq_lens.push(n as u32);
+            p.sample_index.push(at.index);
+        }
+        Ok(packs)
+    }
+
+    fn run_range(&self, unit: u32, start: u64, end: u64) -> Result<UnitData, MixError> {
+        let mut w = jobs::unit_shard_writer(
+            &self.out,
+            unit,
+            self.schema.clone(),
+            self.cfg.shards.clone(),
+        )?;
+        let mut images = self.images();
+        let per = (self.mixer.global_batch() / self.pack.world_size) as usize;
+        let mut d = UnitData::default();
+        for step in start..end {
+            let slots = self.mixer.step_slots(step);
+            let mut rows = Vec::new();
+            for (rank, part) in slots.chunks(per).enumerate() {
+                rows.extend(self.pack_rank(step, rank as u64, part, &mut images)?);
+            }
+            d.packs += rows.len() as u64;
+            d.samples += slots.len() as u64;
+            d.tokens += rows.iter().map(|r| r.input_ids.len() as u64).sum::<u64>();
+            w.write(&packed_batch(&rows))?;
+        }
+        d.shards = w.finish()?;
+        Ok(d)
+    }
+}
+
+impl Job for PackJob<'_> {
+    fn kind(&self) -> &str {
+        "mix.pack"
+    }
+    fn config(&self) -> Value {
+        json!({
+            "stream": self.mixer.description(),
+            "stream_hash": self.mixer.config_hash(),
+            "pack": self.pack,
+            "tokenizer_xxh3": self.counter.tokenizer_xxh3,
+            "steps_per_unit": self.cfg.steps_per_unit,
+            "shards": self.cfg.shards,
+            "schema": shards::schema_fingerprint(&self.schema),
+        })
+    }
+    fn output_root(&self) -> PathBuf {
+        self.out.clone()
+    }
+    fn plan(&self) -> Result<Vec<UnitSpec>, JobError> {
+        let per = self.cfg.steps_per_unit;
+        let steps = self.mixer.steps();
+        Ok((0..steps.div_ceil(per))
+            .map(|k| {
+                let (s, e) = (k * per, ((k + 1) * per).min(steps));
+                UnitSpec {
+                    id: k as u32,
+                    label: format!("steps {s}-{}", e - 1),
+                    weight: (e - s) * self.mixer.global_batch(),
+                    payload: serde_json::to_value(UnitPayload { start: s, end: e })
+                        .expect("payload serializes"),
+                }
+            })
+            .collect())
+    }
+    fn run_unit(&self, unit: &UnitSpec, ctx: &UnitContext) -> Result<UnitOutput, UnitFailure> {
+        let p: UnitPayload = serde_json::from_value(unit.payload.clone())
+            .map_err(|e| UnitFailure::new(format!("bad unit payload: {e}")))?;
+        let d = self
+            .run_range(unit.id, p.start, p.end)
+            .map_err(|e| UnitFailure {
+                file: None,
+                record: Some(unit.label.clone()),
+                reason: e.to_string(),
+            })?;
+        ctx.add_items(d.samples);
+        let (shards, rows) = (d.shards.clone(), d.packs);
+        let data = serde_json::to_value(&d).expect("unit data serializes");
+        Ok(jobs::shard_unit_output(&shards, rows, d.samples, data))
+    }
+    fn commit(&self, done: &[UnitRecord], failed: &[ErrorRecord]) -> Result<(), JobError> {
+        let mut m = jobs::manifest_of_units(
+            RecordKind::PackedSequences,
+            shards::schema_fingerprint(&self.schema),
+            done,
+        )?;
+        let mut t = UnitData::default();
+        for u in done {
+            let d: UnitData = serde_json::from_value(u.output.data.clone())
+                .map_err(|e| JobError::Commit(format!("unit {}: data: {e}", u.unit)))?;
+            t.packs += d.packs;
+            t.samples += d.samples;
+            t.tokens += d.tokens;
+        }
+        let capacity = (t.packs * self.pack.max_len).max(1) as f64;
+        PackAttrs {
+            pack_format: PACK_FORMAT_VERSION,
+            stage: self.mixer.stage(),
+            stream_hash: self.mixer.config_hash().to_string(),
+            global_batch: self.mixer.global_batch(),
+            steps: self.mixer.steps(),
+            world_size: self.pack.world_size,
+            max_len: self.pack.max_len,
+            labels: serde_json::to_value(self.pack.labels)
+                .ok()
+                .and_then(|v| v.as_str().map(String::from))
+                .unwrap_or_default(),
+            ignore_index: IGNORE_INDEX,
+            tokenizer_xxh3: self.counter.tokenizer_xxh3.clone(),
+            packs: t.packs,
+            samples: t.samples,
+            tokens: t.tokens,
+            padding_fraction: 1.0 - t.tokens as f64 / capacity,
+            failed_units: jobs::failed_units_attr(failed),
+        }
+        .write_into(&mut m);
+        m.provenance = jobs::provenance(&self.config(), self.inputs.clone());
+        m.store(&self.out)?;
+        Ok(())
+    }
+    fn clear_outputs(&self) -> Result<(), JobError> {
+        jobs::clear_shard_dataset(&self.out)
+    }
+}
+
+/// Packs stage `mixer` of `cfg` into `out` (job state in `out/_jobs/pack`).
+pub fn write_packed(
+    mixer: &Mixer,
+    cfg: &MixConfig,
+    out: &Path,
+    exec: &dyn Executor,
+    run: &RunOptions,
+) -> Result<JobReport, MixError> {
+    std::fs::create_dir_all(out).map_err(|e| MixError::Io {
+        path: out.to_path_buf(),
+        source: e,
+    })?;
+    let job = PackJob::new(mixer, cfg, out)?;
+    let dir = out.join(records::JOBS_DIR).join(PACK_JOB_DIR);
+    Ok(jobs::run(&job, &dir, exec, run)?)
+}

@@ -1,0 +1,195 @@
+//! Exact token counts (`[tokens.vlm]`): every sample's `tokens` in the
+//! stream against the Hugging Face `tokenizers` package encoding the same
+//! sample rendered in Python from the documented layout, with image sizes
+//! read by Pillow and the Qwen-VL resize rule written out in Python.
+
+mod common;
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use common::*;
+
+const SYSTEM: &str = "You are a helpful assistant.";
+
+/// The golden stage (three frozen sources) with exact counting on.
+fn exact_config(dir: &Path, offset: u64, frames: bool, weight_by: &str) -> PathBuf {
+    let golden = repo().join("tests/data/golden");
+    let qwen3 = repo().join("assets/tokenizers/qwen3/tokenizer.json");
+    let frame = if frames {
+        "frame_size = [480, 640]\n"
+    } else {
+        ""
+    };
+    let text = format!(
+        r#"seed = 0
+global_batch = 8
+steps_per_unit = 4
+
+[tokens]
+action_offset = {offset}
+action_count = 4096
+render_text = true
+
+[tokens.vlm]
+tokenizer = "{qwen3}"
+template = "qwen-vl"
+system = "{SYSTEM}"
+
+[[sources]]
+id = "general_vqa"
+path = "{g}/vqa_v1"
+image_root = "{vqa}"
+
+[[sources]]
+id = "embodied_vqa"
+path = "{g}/vqa_v1_embodied"
+{frame}
+[[sources]]
+id = "action"
+path = "{g}/action_codes_v1"
+frame_size = [480, 640]
+
+[[stage]]
+id = 2
+steps = 8
+weight_by = "{weight_by}"
+
+[[stage.sources]]
+source = "general_vqa"
+weight = 0.3
+
+[[stage.sources]]
+source = "embodied_vqa"
+weight = 0.2
+
+[[stage.sources]]
+source = "action"
+weight = 0.5
+"#,
+        qwen3 = qwen3.display(),
+        g = golden.display(),
+        vqa = repo().join("tests/data/vqa").display(),
+    );
+    let p = dir.join("mix.toml");
+    std::fs::write(&p, text).unwrap();
+    p
+}
+
+fn mix(cfg: &Path, out: &Path) -> std::process::Output {
+    run(&[
+        "mix",
+        "--stage",
+        "2",
+        "--config",
+        cfg.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--no-progress",
+    ])
+}
+
+fn python_recount(stream: &Path, dir: &Path) -> String {
+    let spec = serde_json::json!({
+        "tokenizer": repo().join("assets/tokenizers/qwen3/tokenizer.json"),
+        "offset": 151669, "count": 4096, "system": SYSTEM, "render_text": true,
+        "vision": {"patch_size": 14, "merge_size": 2, "min_pixels": 3136, "max_pixels": 12845056},
+        "sources": {
+            "general_vqa": {"image_root": repo().join("tests/data/vqa"), "frame_size": null},
+            "embodied_vqa": {"image_root": null, "frame_size": [480, 640]},
+            "action": {"image_root": null, "frame_size": [480, 640]},
+        },
+    });
+    let spec_path = dir.join("spec.json");
+    std::fs::write(&spec_path, spec.to_string()).unwrap();
+    let o = Command::new(python())
+        .arg(repo().join("tests/python/check_vlm_tokens.py"))
+        .arg(stream)
+        .arg(&spec_path)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", text(&o));
+    String::from_utf8_lossy(&o.stdout).into_owned()
+}
+
+fn manifest_attrs(dir: &Path) -> serde_json::Value {
+    let m: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.join("manifest.json")).unwrap()).unwrap();
+    m["attrs"].clone()
+}
+
+#[test]
+fn every_sample_counts_what_the_python_tokenizer_encodes() {
+    let t = tempfile::tempdir().unwrap();
+    let cfg = exact_config(t.path(), 151_669, true, "samples");
+    let out = t.path().join("stream");
+    let o = mix(&cfg, &out);
+    assert!(o.status.success(), "{}", text(&o));
+    let report = python_recount(&out, t.path());
+    assert!(
+        report.contains("checked 64 samples, max |diff| 0"),
+        "{report}"
+    );
+    let rule = &manifest_attrs(&out)["token_rule"];
+    assert_eq!(rule["rule"], "exact");
+    assert_eq!(rule["template"], "qwen-vl");
+    assert_eq!(rule["system"], SYSTEM);
+    // The bundled file's sha256 is in assets/tokenizers/qwen3/README.md;
+    // the stream names it by xxh3 of the same bytes.
+    let bytes = std::fs::read(repo().join("assets/tokenizers/qwen3/tokenizer.json")).unwrap();
+    assert_eq!(rule["tokenizer_xxh3"], shards::xxh3_hex(&bytes));
+}
+
+#[test]
+fn token_weighting_uses_the_exact_counts() {
+    // Shares by tokens divide each weight by the source's mean tokens: the
+    // means the stream used must be the exact ones Python recounts.
+    let t = tempfile::tempdir().unwrap();
+    let cfg = exact_config(t.path(), 151_669, true, "tokens");
+    let out = t.path().join("stream");
+    let o = mix(&cfg, &out);
+    assert!(o.status.success(), "{}", text(&o));
+    let report = python_recount(&out, t.path());
+    let means: serde_json::Value = serde_json::from_str(
+        report
+            .lines()
+            .find_map(|l| l.strip_prefix("means "))
+            .expect("means line"),
+    )
+    .unwrap();
+    let attrs = manifest_attrs(&out);
+    let mut compared = 0;
+    for s in attrs["sources"].as_array().unwrap() {
+        let py = &means[s["id"].as_str().unwrap()];
+        // Only a source whose every row is in the stream has its full mean.
+        if py[1] == s["rows"] {
+            assert_eq!(py[0].as_f64(), s["mean_tokens"].as_f64(), "{}", s["id"]);
+            compared += 1;
+        }
+    }
+    assert!(compared >= 2, "{means} vs {}", attrs["sources"]);
+}
+
+#[test]
+fn missing_image_facts_and_colliding_offsets_are_refused_by_name() {
+    let t = tempfile::tempdir().unwrap();
+    let cfg = exact_config(t.path(), 151_669, false, "samples");
+    let o = mix(&cfg, &t.path().join("a"));
+    assert_eq!(o.status.code(), Some(1), "{}", text(&o));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains("source `embodied_vqa`")
+            && err.contains("row 0")
+            && err.contains("set sources.embodied_vqa.frame_size = [height, width]"),
+        "{err}"
+    );
+    let cfg = exact_config(t.path(), 151_665, true, "samples");
+    let o = mix(&cfg, &t.path().join("b"));
+    assert_eq!(o.status.code(), Some(1), "{}", text(&o));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains("tokens.action_offset: 151665 collides with the base vocabulary"),
+        "{err}"
+    );
+    assert!(!t.path().join("b/manifest.json").exists());
+}

@@ -38,6 +38,12 @@ pub struct PackArgs {
     /// Output dataset directory (kind `packed_sequences`).
     #[arg(long)]
     out: PathBuf,
+    /// Overrides `[pack] max_len`.
+    #[arg(long)]
+    max_len: Option<u64>,
+    /// Overrides `[pack] world_size`.
+    #[arg(long)]
+    world_size: Option<u64>,
     #[command(flatten)]
     run: crate::RunArgs,
 }
@@ -158,7 +164,12 @@ pub fn cmd_mix(a: &MixArgs) -> Result<ExitCode> {
 }
 
 pub fn cmd_pack(a: &PackArgs) -> Result<ExitCode> {
-    let (cfg, mx) = open(&a.config, a.stage)?;
+    let (mut cfg, mx) = open(&a.config, a.stage)?;
+    if let Some(p) = cfg.pack.as_mut() {
+        p.max_len = a.max_len.unwrap_or(p.max_len);
+        p.world_size = a.world_size.unwrap_or(p.world_size);
+    }
+    cfg.validate()?;
     let (exec, opts) = crate::run_options(&a.run)?;
     let r = mixer::write_packed(&mx, &cfg, &a.out, &exec, &opts)?;
     crate::print_report(&r);

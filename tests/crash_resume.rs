@@ -1,5 +1,5 @@
 //! Crash-resume fault injection over every job kind: ingest, training,
-//! tokenize, mix and the report (its training units and evaluation).
+//! tokenize, mix, pack and the report (its training units and evaluation).
 //!
 //! Each job is first run uninterrupted (the reference), then crashed many
 //! times and resumed: at named crash points inside shard writes, marker and
@@ -369,6 +369,49 @@ fn every_job_kind_survives_crashes_anywhere() {
     let stream = t.path().join("mix");
     crash_and_resume("mix", &mix(&stream), &stream, 19, &|o| {
         same_dataset(&mix_ref, o)
+    });
+
+    // Packing the same stage with the VLM's tokenizer.
+    let pack_cfg = t.path().join("pack.toml");
+    std::fs::write(
+        &pack_cfg,
+        format!(
+            "seed = 5\nglobal_batch = 8\nsteps_per_unit = 4\n[tokens]\naction_offset = 151669\n\
+             action_count = 256\n[tokens.vlm]\ntokenizer = \"{}\"\ntemplate = \"qwen-vl\"\n\
+             [pack]\nmax_len = 1024\nworld_size = 2\n[shards]\nrow_group_rows = 16\n\
+             [[sources]]\nid = \"general\"\npath = \"{}\"\nimage_root = \"{}/tests/data/vqa\"\n\
+             [[sources]]\nid = \"action\"\npath = \"{}\"\nframe_size = [480, 640]\n\
+             [[stage]]\nid = 2\nsteps = 40\n[[stage.sources]]\nsource = \"general\"\n\
+             weight = 0.25\n[[stage.sources]]\nsource = \"action\"\nweight = 0.75\n",
+            repo()
+                .join("assets/tokenizers/qwen3/tokenizer.json")
+                .display(),
+            vqa.display(),
+            repo().display(),
+            codes_ref.display()
+        ),
+    )
+    .unwrap();
+    let pack = |out: &Path| {
+        strings(&[
+            "pack",
+            "--stage",
+            "2",
+            "--config",
+            pack_cfg.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+            "--workers",
+            "2",
+            "--no-progress",
+        ])
+    };
+    let pack_ref = t.path().join("ref-pack");
+    let o = pipeline().args(pack(&pack_ref)).output().unwrap();
+    assert!(o.status.success(), "{}", text(&o));
+    let packed = t.path().join("pack");
+    crash_and_resume("pack", &pack(&packed), &packed, 29, &|o| {
+        same_dataset(&pack_ref, o)
     });
 
     // The report's training units (FACT and VQ) and its evaluation.

@@ -193,3 +193,145 @@ fn missing_image_facts_and_colliding_offsets_are_refused_by_name() {
     );
     assert!(!t.path().join("b/manifest.json").exists());
 }
+
+fn pack(cfg: &Path, out: &Path, extra: &[&str]) -> std::process::Output {
+    let mut args = vec![
+        "pack",
+        "--stage",
+        "2",
+        "--config",
+        cfg.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--no-progress",
+    ];
+    args.extend(extra);
+    run(&args)
+}
+
+/// The exact-count config with a `[pack]` table (plus `extra` lines).
+fn pack_config(dir: &Path, max_len: u64, world_size: u64, extra: &str) -> PathBuf {
+    let p = exact_config(dir, 151_669, true, "samples");
+    let mut text = std::fs::read_to_string(&p).unwrap();
+    text.push_str(&format!(
+        "\n[pack]\nmax_len = {max_len}\nworld_size = {world_size}\n{extra}"
+    ));
+    std::fs::write(&p, text).unwrap();
+    p
+}
+
+#[test]
+fn packed_sequences_are_the_python_tokenization_of_each_ranks_slots() {
+    let t = tempfile::tempdir().unwrap();
+    let cfg = pack_config(t.path(), 2048, 2, "");
+    let stream = t.path().join("stream");
+    let o = mix(&cfg, &stream);
+    assert!(o.status.success(), "{}", text(&o));
+    let packed = t.path().join("packed");
+    let o = pack(&cfg, &packed, &[]);
+    assert!(o.status.success(), "{}", text(&o));
+    assert!(
+        String::from_utf8_lossy(&o.stdout).contains("stage 2: 64 samples -> "),
+        "{}",
+        text(&o)
+    );
+    check_packed(&stream, &packed, t.path());
+    // Hugging Face `datasets` reads it unchanged.
+    let cache = t.path().join("hf-cache");
+    let o = Command::new(python())
+        .arg(repo().join("tests/python/hf_datasets_read.py"))
+        .arg(&cache)
+        .arg(&packed)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", text(&o));
+    assert!(
+        String::from_utf8_lossy(&o.stdout).contains("packed: kind packed_sequences,"),
+        "{}",
+        text(&o)
+    );
+}
+
+/// tests/python/check_packed.py over a stream and its packing.
+fn check_packed(stream: &Path, packed: &Path, dir: &Path) {
+    python_recount(stream, dir);
+    let o = Command::new(python())
+        .arg(repo().join("tests/python/check_packed.py"))
+        .arg(stream)
+        .arg(packed)
+        .arg(dir.join("spec.json"))
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", text(&o));
+    assert!(
+        String::from_utf8_lossy(&o.stdout).contains("64 samples, padding"),
+        "{}",
+        text(&o)
+    );
+}
+
+#[test]
+fn token_budget_steps_group_the_stream_within_the_budget() {
+    // The golden stage is 41,289 tokens in 8 steps of 8 samples; 4,000
+    // tokens per step over 4 ranks make more, shorter steps, each sample to
+    // the least-loaded rank.
+    let t = tempfile::tempdir().unwrap();
+    let cfg = pack_config(t.path(), 2048, 4, "tokens_per_step = 4000\n");
+    let stream = t.path().join("stream");
+    let o = mix(&cfg, &stream);
+    assert!(o.status.success(), "{}", text(&o));
+    let packed = t.path().join("packed");
+    let o = pack(&cfg, &packed, &[]);
+    assert!(o.status.success(), "{}", text(&o));
+    let attrs = manifest_attrs(&packed);
+    assert_eq!(attrs["batching"]["mode"], "tokens");
+    assert!(attrs["steps"].as_u64().unwrap() > 8, "{attrs}");
+    check_packed(&stream, &packed, t.path());
+    // A budget below one sample is refused by name.
+    let small = pack_config(t.path(), 2048, 4, "tokens_per_step = 500\n");
+    let o = pack(&small, &t.path().join("small"), &[]);
+    assert_eq!(o.status.code(), Some(1), "{}", text(&o));
+    assert!(
+        text(&o).contains("pack.tokens_per_step: 500 is below stream sample"),
+        "{}",
+        text(&o)
+    );
+}
+
+#[test]
+fn packing_gives_the_same_bytes_for_any_worker_count() {
+    let t = tempfile::tempdir().unwrap();
+    let cfg = pack_config(t.path(), 1024, 4, "tokens_per_step = 6000\n");
+    let (a, b) = (t.path().join("a"), t.path().join("b"));
+    let o = pack(&cfg, &a, &["--workers", "1"]);
+    assert!(o.status.success(), "{}", text(&o));
+    let o = pack(&cfg, &b, &["--workers", "2"]);
+    assert!(o.status.success(), "{}", text(&o));
+    assert_same_dataset(&a, &b);
+}
+
+#[test]
+fn a_sample_longer_than_max_len_fails_its_unit_by_name() {
+    let t = tempfile::tempdir().unwrap();
+    // Action samples are 834 tokens (two 480x640 frames of 391 + text).
+    let cfg = pack_config(t.path(), 600, 1, "");
+    let out = t.path().join("p");
+    let o = pack(&cfg, &out, &[]);
+    assert_eq!(o.status.code(), Some(2), "{}", text(&o));
+    let all = text(&o);
+    assert!(
+        all.contains("source `action`")
+            && all.contains("stream sample")
+            && all.contains("tokens do not fit pack.max_len 600"),
+        "{all}"
+    );
+    // Without [pack] or [tokens.vlm] the command says what to add.
+    let plain = exact_config(t.path(), 151_669, true, "samples");
+    let o = pack(&plain, &t.path().join("q"), &[]);
+    assert_eq!(o.status.code(), Some(1), "{}", text(&o));
+    assert!(
+        text(&o).contains("pack: add a [pack] table"),
+        "{}",
+        text(&o)
+    );
+}

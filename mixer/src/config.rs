@@ -92,6 +92,11 @@ pub struct PackConfig {
     /// Which tokens carry loss.
     #[serde(default)]
     pub labels: LabelRule,
+    /// Token-budget batches: consecutive stream samples are grouped into
+    /// steps of at most this many tokens (all ranks together) instead of
+    /// the stream's `global_batch` samples per step.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub tokens_per_step: Option<u64>,
 }
 
 fn one() -> u64 {
@@ -366,6 +371,9 @@ impl MixConfig {
         if let Some(p) = &self.pack {
             if p.max_len == 0 {
                 return Err(MixError::config("pack.max_len", "must be >= 1"));
+            }
+            if p.tokens_per_step == Some(0) {
+                return Err(MixError::config("pack.tokens_per_step", "must be >= 1"));
             }
             if p.world_size == 0 || !self.global_batch.is_multiple_of(p.world_size) {
                 return Err(MixError::config(

@@ -9,6 +9,12 @@
 //! rows, resuming at step k is reading from step k, and units are step
 //! ranges whose bytes do not depend on workers or interruptions. A sample
 //! is never split: its image pads must stay with their image.
+//!
+//! Token-budget steps (`tokens_per_step`) regroup the same stream order
+//! into steps of at most N tokens, so a step's compute is bounded by
+//! tokens instead of samples while the stage keeps the stream's
+//! proportions; within such a step each sample goes to the least-loaded
+//! rank, which balances tokens across ranks.
 
 use std::path::{Path, PathBuf};
 
@@ -52,6 +58,8 @@ pub struct PackJob<'a> {
     mixer: &'a Mixer,
     cfg: &'a MixConfig,
     pack: PackConfig,
+    /// First stream position of every output step, and the end.
+    starts: Vec<u64>,
     counter: VlmCounter,
     out: PathBuf,
     schema: SchemaRef,
@@ -77,10 +85,17 @@ impl<'a> PackJob<'a> {
             ));
         }
         mixer.check_world(0, pack.world_size)?;
+        let starts = match pack.tokens_per_step {
+            None => (0..=mixer.steps())
+                .map(|s| s * mixer.global_batch())
+                .collect(),
+            Some(n) => budget_steps(mixer, n)?,
+        };
         Ok(PackJob {
             mixer,
             cfg,
             pack,
+            starts,
             counter: VlmCounter::open(vlm, &cfg.tokens)?,
             out: out.to_path_buf(),
             schema: packed_schema(),
@@ -179,6 +194,31 @@ impl<'a> PackJob<'a> {
         Ok(packs)
     }
 
+    /// The slots of stream positions `lo..hi`, split over the ranks: the
+    /// stream's slot ranges per step, or, with a token budget, each sample
+    /// to the rank with the fewest tokens so far (ties to the lower rank).
+    fn ranks(&self, lo: u64, hi: u64) -> Vec<Vec<crate::Slot>> {
+        let w = self.pack.world_size as usize;
+        let mut ranks = vec![Vec::new(); w];
+        let mut load = vec![0u64; w];
+        let b = self.mixer.global_batch();
+        let mut cached: Option<(u64, Vec<crate::Slot>)> = None;
+        for p in lo..hi {
+            let step = p / b;
+            if cached.as_ref().is_none_or(|c| c.0 != step) {
+                cached = Some((step, self.mixer.step_slots(step)));
+            }
+            let at = cached.as_ref().expect("cached").1[(p % b) as usize];
+            let r = match self.pack.tokens_per_step {
+                None => (p % b) as usize / (b as usize / w),
+                Some(_) => (0..w).min_by_key(|&r| (load[r], r)).expect("w >= 1"),
+            };
+            load[r] += self.mixer.sample(at).body.tokens;
+            ranks[r].push(at);
+        }
+        ranks
+    }
+
     fn run_range(&self, unit: u32, start: u64, end: u64) -> Result<UnitData, MixError> {
         let mut w = jobs::unit_shard_writer(
             &self.out,
@@ -187,22 +227,61 @@ impl<'a> PackJob<'a> {
             self.cfg.shards.clone(),
         )?;
         let mut images = self.images();
-        let per = (self.mixer.global_batch() / self.pack.world_size) as usize;
         let mut d = UnitData::default();
         for step in start..end {
-            let slots = self.mixer.step_slots(step);
+            let (lo, hi) = (self.starts[step as usize], self.starts[step as usize + 1]);
             let mut rows = Vec::new();
-            for (rank, part) in slots.chunks(per).enumerate() {
+            for (rank, part) in self.ranks(lo, hi).iter().enumerate() {
                 rows.extend(self.pack_rank(step, rank as u64, part, &mut images)?);
             }
             d.packs += rows.len() as u64;
-            d.samples += slots.len() as u64;
+            d.samples += hi - lo;
             d.tokens += rows.iter().map(|r| r.input_ids.len() as u64).sum::<u64>();
             w.write(&packed_batch(&rows))?;
         }
         d.shards = w.finish()?;
         Ok(d)
     }
+
+    fn steps(&self) -> u64 {
+        self.starts.len() as u64 - 1
+    }
+
+    fn batching(&self) -> Value {
+        match self.pack.tokens_per_step {
+            None => json!({"mode": "samples", "samples_per_step": self.mixer.global_batch()}),
+            Some(n) => json!({"mode": "tokens", "tokens_per_step": n}),
+        }
+    }
+}
+
+/// Step starts of token-budget batches: consecutive stream samples while
+/// their tokens fit `budget`.
+fn budget_steps(mixer: &Mixer, budget: u64) -> Result<Vec<u64>, MixError> {
+    let mut starts = vec![0u64];
+    let mut used = 0u64;
+    for step in 0..mixer.steps() {
+        for at in mixer.step_slots(step) {
+            let s = mixer.sample(at);
+            let t = s.body.tokens;
+            if t > budget {
+                return Err(MixError::config(
+                    "pack.tokens_per_step",
+                    format!(
+                        "{budget} is below stream sample {} ({} of source `{}`, {t} tokens)",
+                        at.index, s.body.id, s.source_id
+                    ),
+                ));
+            }
+            if used + t > budget {
+                starts.push(at.index);
+                used = 0;
+            }
+            used += t;
+        }
+    }
+    starts.push(mixer.len());
+    Ok(starts)
 }
 
 impl Job for PackJob<'_> {
@@ -225,14 +304,14 @@ impl Job for PackJob<'_> {
     }
     fn plan(&self) -> Result<Vec<UnitSpec>, JobError> {
         let per = self.cfg.steps_per_unit;
-        let steps = self.mixer.steps();
+        let steps = self.steps();
         Ok((0..steps.div_ceil(per))
             .map(|k| {
                 let (s, e) = (k * per, ((k + 1) * per).min(steps));
                 UnitSpec {
                     id: k as u32,
                     label: format!("steps {s}-{}", e - 1),
-                    weight: (e - s) * self.mixer.global_batch(),
+                    weight: self.starts[e as usize] - self.starts[s as usize],
                     payload: serde_json::to_value(UnitPayload { start: s, end: e })
                         .expect("payload serializes"),
                 }
@@ -274,7 +353,8 @@ impl Job for PackJob<'_> {
             stage: self.mixer.stage(),
             stream_hash: self.mixer.config_hash().to_string(),
             global_batch: self.mixer.global_batch(),
-            steps: self.mixer.steps(),
+            batching: self.batching(),
+            steps: self.steps(),
             world_size: self.pack.world_size,
             max_len: self.pack.max_len,
             labels: serde_json::to_value(self.pack.labels)

@@ -141,7 +141,7 @@ pub struct SampleBody {
     pub observations: Vec<Observation>,
     /// VLM token ids of the action (empty for VQA).
     pub action_ids: Vec<u32>,
-    /// Estimated tokens (FORMAT: ceil(chars / chars_per_token) + image_tokens
+    /// Tokens: exact with `[tokens.vlm]`, else estimated (FORMAT: ceil(chars / chars_per_token) + image_tokens
     /// per observation + action tokens).
     pub tokens: u64,
 }

@@ -50,6 +50,10 @@ pub struct PackAttrs {
     pub stage: u32,
     pub stream_hash: String,
     pub global_batch: u64,
+    /// `{mode: "samples", samples_per_step}` (the stream's steps) or
+    /// `{mode: "tokens", tokens_per_step}` (token-budget steps).
+    pub batching: Value,
+    /// Output steps.
     pub steps: u64,
     pub world_size: u64,
     pub max_len: u64,
@@ -139,4 +143,52 @@ pub fn packed_batch(rows: &[PackedRow]) -> RecordBatch {
         ),
     ];
     RecordBatch::try_new(packed_schema(), cols).expect("columns match the packed_sequences schema")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn format_md_states_the_schema_this_build_writes() {
+        let doc =
+            std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/../FORMAT.md")).unwrap();
+        let canon = shards::canonical_schema(&packed_schema());
+        assert!(
+            doc.contains(&format!("`{canon}`")),
+            "FORMAT.md lacks {canon}"
+        );
+    }
+
+    #[test]
+    fn batches_keep_each_rows_lists_apart() {
+        let rows = vec![
+            PackedRow {
+                step: 3,
+                rank: 1,
+                pack: 0,
+                input_ids: vec![5, 6, 7],
+                labels: vec![-100, 6, 7],
+                position_ids: vec![0, 0, 1],
+                seq_lens: vec![1, 2],
+                sample_index: vec![40, 41],
+            },
+            PackedRow {
+                step: 3,
+                rank: 1,
+                pack: 1,
+                input_ids: vec![9],
+                labels: vec![9],
+                position_ids: vec![0],
+                seq_lens: vec![1],
+                sample_index: vec![42],
+            },
+        ];
+        let b = packed_batch(&rows);
+        assert_eq!(b.num_rows(), 2);
+        let ids = b.column(4).as_any().downcast_ref::<ListArray>().unwrap();
+        assert_eq!(ids.value_offsets(), &[0, 3, 4]);
+        let tokens = b.column(3).as_any().downcast_ref::<UInt32Array>().unwrap();
+        assert_eq!(tokens.values(), &[3, 1]);
+    }
 }

@@ -24,7 +24,7 @@ pub use manifest::{
     FORMAT_VERSION, MANIFEST_FILE,
 };
 pub use reader::{OpenOptions, ShardDataset, VerifyReport};
-pub use schema::schema_fingerprint;
+pub use schema::{canonical_schema, schema_fingerprint};
 pub use writer::{ShardLimits, ShardWriter, WrittenShard};
 
 /// xxh3-64 of a byte slice, in the fixed-width lowercase hex form used in

@@ -6,7 +6,9 @@ character spans, independently of the packer.
     python check_packed.py STREAM_DIR PACK_DIR SPEC.json
 
 SPEC as for check_vlm_tokens.py. Checks, for every rank of every step: the
-ranks' sequences hold exactly their slots of the stream, in slot order;
+steps are the stream's (or, with a token budget, greedy runs of consecutive
+samples within it), each rank holds exactly its samples (the stream's slot
+ranges, or least-loaded assignment), in stream order;
 each sequence is the concatenation of its samples' ids; labels are the id
 on assistant content + its <|im_end|> and -100 elsewhere; position ids
 restart per sample; no sequence exceeds max_len and each one's first
@@ -51,6 +53,68 @@ def expected(row, spec, src, tok):
     return enc.ids, labels
 
 
+def expected_steps(stream, attrs):
+    """Stream positions of each output step: the stream's steps, or greedy
+    groups of consecutive samples within the token budget."""
+    order = sorted(stream)
+    mode = attrs["batching"]["mode"]
+    if mode == "samples":
+        b = attrs["global_batch"]
+        return [order[k:k + b] for k in range(0, len(order), b)]
+    assert mode == "tokens", mode
+    budget, steps, used = attrs["batching"]["tokens_per_step"], [[]], 0
+    for i in order:
+        t = stream[i]["tokens"]
+        assert t <= budget
+        if used + t > budget:
+            steps.append([])
+            used = 0
+        steps[-1].append(i)
+        used += t
+    return steps
+
+
+def expected_ranks(positions, stream, attrs):
+    """Each rank's stream positions of one step: the stream's slot ranges, or
+    each sample to the least-loaded rank (ties to the lower rank)."""
+    w = attrs["world_size"]
+    ranks = [[] for _ in range(w)]
+    if attrs["batching"]["mode"] == "samples":
+        per = attrs["global_batch"] // w
+        for i in positions:
+            ranks[(i % attrs["global_batch"]) // per].append(i)
+        return ranks
+    load = [0] * w
+    for i in positions:
+        r = min(range(w), key=lambda k: (load[k], k))
+        load[r] += stream[i]["tokens"]
+        ranks[r].append(i)
+    return ranks
+
+
+def check_packs(ps, stream, spec, tok, max_len):
+    """One rank's sequences at one step: ids, labels, positions, next-fit."""
+    prev = None
+    for p in ps:
+        ids, labels, pos, lens = [], [], [], []
+        for i in p["sample_index"]:
+            r = stream[i]
+            e_ids, e_labels = expected(r, spec, spec["sources"][r["source"]], tok)
+            assert len(e_ids) == r["tokens"], (i, len(e_ids), r["tokens"])
+            ids += e_ids
+            labels += e_labels
+            pos += list(range(len(e_ids)))
+            lens.append(len(e_ids))
+        where = (p["step"], p["rank"], p["pack"])
+        assert p["input_ids"] == ids, (where, "ids")
+        assert p["labels"] == labels, (where, "labels")
+        assert p["position_ids"] == pos and p["seq_lens"] == lens, where
+        assert p["tokens"] == len(ids) <= max_len, (where, len(ids))
+        if prev is not None:
+            assert prev + lens[0] > max_len, (where, "next-fit")
+        prev = len(ids)
+
+
 def rows_of(d):
     out = []
     for f in sorted(glob.glob(os.path.join(d, "*.parquet"))):
@@ -65,44 +129,29 @@ def main():
     tok.add_tokens([AddedToken(f"<act_{c}>", normalized=False) for c in range(spec["count"])])
     stream = {r["index"]: r for r in rows_of(stream_dir)}
     attrs = json.load(open(os.path.join(pack_dir, "manifest.json")))["attrs"]
-    b, w, max_len = attrs["global_batch"], attrs["world_size"], attrs["max_len"]
+    max_len = attrs["max_len"]
     assert attrs["labels"] == "assistant", attrs["labels"]
     packs = rows_of(pack_dir)
     by = {}
     for p in packs:
         by.setdefault((p["step"], p["rank"]), []).append(p)
-    seen = []
-    for (step, rank), ps in sorted(by.items()):
-        assert [p["pack"] for p in ps] == list(range(len(ps))), (step, rank)
-        idx = [i for p in ps for i in p["sample_index"]]
-        per = b // w
-        want = list(range(step * b + rank * per, step * b + (rank + 1) * per))
-        assert idx == want, (step, rank, idx, want)
-        prev = None
-        for p in ps:
-            ids, labels, pos, lens = [], [], [], []
-            for i in p["sample_index"]:
-                r = stream[i]
-                e_ids, e_labels = expected(r, spec, spec["sources"][r["source"]], tok)
-                assert len(e_ids) == r["tokens"], (i, len(e_ids), r["tokens"])
-                ids += e_ids
-                labels += e_labels
-                pos += list(range(len(e_ids)))
-                lens.append(len(e_ids))
-            assert p["input_ids"] == ids, (step, rank, p["pack"], "ids")
-            assert p["labels"] == labels, (step, rank, p["pack"], "labels")
-            assert p["position_ids"] == pos and p["seq_lens"] == lens, (step, rank, p["pack"])
-            assert p["tokens"] == len(ids) <= max_len, (step, rank, p["pack"], len(ids))
-            if prev is not None:
-                assert prev + lens[0] > max_len, (step, rank, p["pack"], "next-fit")
-            prev = len(ids)
-        seen += idx
+    steps = expected_steps(stream, attrs)
+    assert attrs["steps"] == len(steps), (attrs["steps"], len(steps))
+    for step, positions in enumerate(steps):
+        for rank, want in enumerate(expected_ranks(positions, stream, attrs)):
+            ps = by.pop((step, rank), [])
+            assert [p["pack"] for p in ps] == list(range(len(ps))), (step, rank)
+            idx = [i for p in ps for i in p["sample_index"]]
+            assert idx == want, (step, rank, idx, want)
+            check_packs(ps, stream, spec, tok, max_len)
+    assert not by, f"sequences of no expected (step, rank): {sorted(by)[:5]}"
+    seen = [i for p in packs for i in p["sample_index"]]
     assert sorted(seen) == sorted(stream), "every stream sample packed once"
     tokens = sum(p["tokens"] for p in packs)
     padding = 1 - tokens / (len(packs) * max_len)
     assert attrs["packs"] == len(packs) and attrs["tokens"] == tokens, attrs
     assert abs(attrs["padding_fraction"] - padding) < 1e-12, (attrs["padding_fraction"], padding)
-    for rank in range(w):
+    for rank in range(attrs["world_size"]):
         raw = [p for p in packs if p["rank"] == rank]
         got = list(PackedStream(pack_dir, rank=rank, pad_to=max_len))
         assert len(got) == len(raw), rank

@@ -1,0 +1,28 @@
+#!/usr/bin/env bash
+# Packing efficiency of the demo stages: `pipeline pack` of configs/mix-paper.toml
+# stages 2 and 3 at several sequence lengths and world sizes, and the share
+# of a padded batch that is padding. Needs the demo's inputs (scripts/demo.sh).
+#   scripts/pack_efficiency.sh > results/trainer-streams/packing.md
+set -euo pipefail
+cd "$(dirname "$0")/.."
+source scripts/env.sh
+bin="${PIPELINE_BIN:-$CARGO_TARGET_DIR/release/pipeline}"
+out="${OUT:-out/pack-efficiency}"
+echo "| stage | world size | samples per rank-step | max_len | samples | sequences | tokens | padding |"
+echo "|---|---|---|---|---|---|---|---|"
+for stage in 2 3; do
+  for world in 1 8; do
+    for len in 2048 4096 8192; do
+      d="$out/s$stage-w$world-l$len"
+      rm -rf "$d"
+      "$bin" pack --stage "$stage" --config configs/mix-paper.toml --out "$d" \
+        --max-len "$len" --world-size "$world" --no-progress > /dev/null
+      python3 - "$d" "$world" <<'PY'
+import json, sys
+a = json.load(open(sys.argv[1] + "/manifest.json"))["attrs"]
+w = int(sys.argv[2])
+print(f"| {a['stage']} | {w} | {a['global_batch'] // w} | {a['max_len']} | {a['samples']} | {a['packs']} | {a['tokens']} | {100 * a['padding_fraction']:.2f}% |")
+PY
+    done
+  done
+done

@@ -14,6 +14,7 @@ mod bag_cmd;
 mod eval_cmd;
 mod inspect;
 mod mix_cmd;
+mod query_cmd;
 mod report_cmd;
 mod slurm_cmd;
 mod tokenize_cmd;
@@ -81,6 +82,9 @@ enum Cmd {
     /// Build template embodied VQA (vqa shards) from an action-chunk dataset.
     MakeEmbodiedVqa(mix_cmd::EmbodiedArgs),
     /// Score a model's answers on reasoning benchmarks (`eval eriq`).
+    /// SQL over a shard dataset, scanned lazily (polars): counts per
+    /// embodiment / task / episode, episode lengths, code usage.
+    Query(query_cmd::QueryArgs),
     Eval {
         #[command(subcommand)]
         cmd: eval_cmd::EvalCmd,
@@ -409,6 +413,7 @@ fn main() -> ExitCode {
         Cmd::VlmTokenizer(a) => mix_cmd::cmd_vlm_tokenizer(a),
         Cmd::MakeEmbodiedVqa(a) => mix_cmd::cmd_make_embodied_vqa(a),
         Cmd::Eval { cmd } => eval_cmd::cmd_eval(cmd),
+        Cmd::Query(a) => query_cmd::cmd_query(a),
         Cmd::Bag { cmd } => bag_cmd::run(cmd),
     };
     match res {

@@ -125,26 +125,30 @@ pub fn cmd_mix(a: &MixArgs) -> Result<ExitCode> {
             mx.len(),
             mx.config_hash()
         );
+        let rule = if cfg.tokens.vlm.is_some() {
+            "exact"
+        } else {
+            "estimated"
+        };
+        println!("  tokens per sample: {rule}");
         println!(
-            "  {:<16} {:>10} {:>9} {:>9} {:>5} {:>5} {:>9} {:>8}",
-            "source", "rows", "fraction", "expected", "min", "max", "total", "epochs"
+            "  {:<16} {:>10} {:>9} {:>9} {:>5} {:>5} {:>9} {:>8} {:>10}",
+            "source", "rows", "fraction", "expected", "min", "max", "total", "epochs", "mean tok"
         );
         for (q, p) in mx.quota_summary().iter().zip(mx.plans()) {
             let f = |k: &str| q[k].as_f64().unwrap_or(0.0);
+            let src = mx.sources().iter().find(|s| s.id == p.id);
             println!(
-                "  {:<16} {:>10} {:>9.4} {:>9.3} {:>5} {:>5} {:>9} {:>8.3}",
+                "  {:<16} {:>10} {:>9.4} {:>9.3} {:>5} {:>5} {:>9} {:>8.3} {:>10.1}",
                 p.id,
-                mx.sources()
-                    .iter()
-                    .find(|s| s.id == p.id)
-                    .map(|s| s.len())
-                    .unwrap_or(0),
+                src.map(|s| s.len()).unwrap_or(0),
                 p.fraction,
                 f("expected_per_batch"),
                 f("min_per_batch"),
                 f("max_per_batch"),
                 f("total"),
-                f("epochs")
+                f("epochs"),
+                src.map(|s| s.mean_tokens()).unwrap_or(0.0)
             );
         }
         let show = mx.steps().min(4);

@@ -8,8 +8,17 @@ cd "$(dirname "$0")/.."
 source scripts/env.sh
 bin="${PIPELINE_BIN:-$CARGO_TARGET_DIR/release/pipeline}"
 out="${OUT:-out/pack-efficiency}"
-echo "| stage | world size | samples per rank-step | max_len | samples | sequences | tokens | padding |"
-echo "|---|---|---|---|---|---|---|---|"
+row() {
+  python3 - "$1" <<'PY'
+import json, sys
+a = json.load(open(sys.argv[1] + "/manifest.json"))["attrs"]
+b = a["batching"]
+step = f"{b['samples_per_step']} samples" if b["mode"] == "samples" else f"<= {b['tokens_per_step']} tokens"
+print(f"| {a['stage']} | {a['world_size']} | {step} | {a['max_len']} | {a['samples']} | {a['steps']} | {a['packs']} | {a['tokens']} | {100 * a['padding_fraction']:.2f}% |")
+PY
+}
+echo "| stage | world size | step | max_len | samples | steps | sequences | tokens | padding |"
+echo "|---|---|---|---|---|---|---|---|---|"
 for stage in 2 3; do
   for world in 1 8; do
     for len in 2048 4096 8192; do
@@ -17,12 +26,15 @@ for stage in 2 3; do
       rm -rf "$d"
       "$bin" pack --stage "$stage" --config configs/mix-paper.toml --out "$d" \
         --max-len "$len" --world-size "$world" --no-progress > /dev/null
-      python3 - "$d" "$world" <<'PY'
-import json, sys
-a = json.load(open(sys.argv[1] + "/manifest.json"))["attrs"]
-w = int(sys.argv[2])
-print(f"| {a['stage']} | {w} | {a['global_batch'] // w} | {a['max_len']} | {a['samples']} | {a['packs']} | {a['tokens']} | {100 * a['padding_fraction']:.2f}% |")
-PY
+      row "$d"
     done
+  done
+  # Token-budget steps: one max_len sequence's worth of tokens per rank.
+  for world in 1 8; do
+    d="$out/s$stage-w$world-l4096-budget"
+    rm -rf "$d"
+    "$bin" pack --stage "$stage" --config configs/mix-paper.toml --out "$d" --max-len 4096 \
+      --world-size "$world" --tokens-per-step $((world * 4096)) --no-progress > /dev/null
+    row "$d"
   done
 done

@@ -44,6 +44,9 @@ pub struct PackArgs {
     /// Overrides `[pack] world_size`.
     #[arg(long)]
     world_size: Option<u64>,
+    /// Token-budget steps of at most N tokens (overrides `[pack] tokens_per_step`).
+    #[arg(long)]
+    tokens_per_step: Option<u64>,
     #[command(flatten)]
     run: crate::RunArgs,
 }
@@ -172,6 +175,7 @@ pub fn cmd_pack(a: &PackArgs) -> Result<ExitCode> {
     if let Some(p) = cfg.pack.as_mut() {
         p.max_len = a.max_len.unwrap_or(p.max_len);
         p.world_size = a.world_size.unwrap_or(p.world_size);
+        p.tokens_per_step = a.tokens_per_step.or(p.tokens_per_step);
     }
     cfg.validate()?;
     let (exec, opts) = crate::run_options(&a.run)?;

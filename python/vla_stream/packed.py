@@ -10,30 +10,19 @@ input_ids, the model shifts), `position_ids` (restarting at each sample),
 arrays to a fixed length and adds `attention_mask`.
 """
 
-import json
 import os
 
 import numpy as np
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
-from .reader import StreamError
+from .reader import StreamError, read_manifest
 
 PACK_FORMAT = 1
 
 
 def load_packed_manifest(path):
-    mpath = os.path.join(path, "manifest.json")
-    try:
-        with open(mpath, "rb") as f:
-            m = json.load(f)
-    except OSError as e:
-        raise StreamError(f"{mpath}: {e}") from e
-    if m.get("kind") != "packed_sequences":
-        raise StreamError(f"{mpath}: holds {m.get('kind')}, expected packed_sequences")
-    if m["attrs"].get("pack_format") != PACK_FORMAT:
-        raise StreamError(f"{mpath}: pack_format {m['attrs'].get('pack_format')} is not {PACK_FORMAT}")
-    return m
+    return read_manifest(path, "packed_sequences", "pack_format", PACK_FORMAT)
 
 
 class PackedStream:

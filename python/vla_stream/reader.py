@@ -21,7 +21,8 @@ class StreamError(ValueError):
     """A stream or argument this reader refuses, with the reason."""
 
 
-def load_manifest(path):
+def read_manifest(path, kind, version_attr, version):
+    """The manifest of a `kind` dataset whose attrs[version_attr] is `version`."""
     mpath = os.path.join(path, "manifest.json")
     try:
         with open(mpath, "rb") as f:
@@ -30,13 +31,17 @@ def load_manifest(path):
         raise StreamError(f"{mpath}: {e}") from e
     if m.get("format") != "vla-shards" or m.get("version") != 1:
         raise StreamError(f"{mpath}: not a vla-shards v1 manifest")
-    if m.get("kind") != "mixed_samples":
-        raise StreamError(f"{mpath}: holds {m.get('kind')}, expected mixed_samples")
-    if m["attrs"].get("mix_format") != MIX_FORMAT:
+    if m.get("kind") != kind:
+        raise StreamError(f"{mpath}: holds {m.get('kind')}, expected {kind}")
+    if m["attrs"].get(version_attr) != version:
         raise StreamError(
-            f"{mpath}: mix_format {m['attrs'].get('mix_format')} is not {MIX_FORMAT}"
+            f"{mpath}: {version_attr} {m['attrs'].get(version_attr)} is not {version}"
         )
     return m
+
+
+def load_manifest(path):
+    return read_manifest(path, "mixed_samples", "mix_format", MIX_FORMAT)
 
 
 def _torch_worker_info():

@@ -311,7 +311,7 @@ fn packing_gives_the_same_bytes_for_any_worker_count() {
 }
 
 #[test]
-fn a_sample_longer_than_max_len_fails_its_unit_by_name() {
+fn oversize_samples_source_outputs_and_missing_tables_are_refused_by_name() {
     let t = tempfile::tempdir().unwrap();
     // Action samples are 834 tokens (two 480x640 frames of 391 + text).
     let cfg = pack_config(t.path(), 600, 1, "");
@@ -325,6 +325,23 @@ fn a_sample_longer_than_max_len_fails_its_unit_by_name() {
             && all.contains("tokens do not fit pack.max_len 600"),
         "{all}"
     );
+    // Packing into a source folder is refused before anything is cleared.
+    let src = t.path().join("codes");
+    copy_tree(&repo().join("tests/data/golden/action_codes_v1"), &src);
+    let golden_codes = repo().join("tests/data/golden/action_codes_v1");
+    let text_cfg = std::fs::read_to_string(&cfg).unwrap().replace(
+        &golden_codes.display().to_string(),
+        &src.display().to_string(),
+    );
+    std::fs::write(&cfg, text_cfg).unwrap();
+    let o = pack(&cfg, &src, &[]);
+    assert_eq!(o.status.code(), Some(1), "{}", text(&o));
+    assert!(
+        text(&o).contains("the packed dataset must not be written into source `action`"),
+        "{}",
+        text(&o)
+    );
+    assert_same_dataset(&golden_codes, &src);
     // Without [pack] or [tokens.vlm] the command says what to add.
     let plain = exact_config(t.path(), 151_669, true, "samples");
     let o = pack(&plain, &t.path().join("q"), &[]);

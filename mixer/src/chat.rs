@@ -118,11 +118,12 @@ pub struct Rendered {
     pub train: Vec<Range<usize>>,
 }
 
-/// Renders `turns` in the layout above; `image_tokens[i]` belongs to the
+/// Renders `turns` in the layout above (no system turn when `system` is
+/// empty); `image_tokens[i]` belongs to the
 /// i-th image (tags first, in order; untagged images lead the first user
 /// turn).
 pub fn render(
-    system: Option<&str>,
+    system: &str,
     turns: &[(String, String)],
     image_tokens: &[u64],
 ) -> Result<Rendered, String> {
@@ -139,8 +140,8 @@ pub fn render(
     }
     let mut text = String::new();
     let mut train = Vec::new();
-    if let Some(s) = system.filter(|s| !s.is_empty()) {
-        text.push_str(&format!("<|im_start|>system\n{s}<|im_end|>\n"));
+    if !system.is_empty() {
+        text.push_str(&format!("<|im_start|>system\n{system}<|im_end|>\n"));
     }
     for (role, content) in turns {
         text.push_str(&format!("<|im_start|>{role}\n"));
@@ -280,17 +281,17 @@ mod tests {
             ("user".to_string(), "<image>\nWhat?".to_string()),
             ("assistant".to_string(), "Yes".to_string()),
         ];
-        let r = render(Some("Sys"), &turns, &[4]).unwrap();
+        let r = render("Sys", &turns, &[4]).unwrap();
         assert_eq!(
             r.text,
             "<|im_start|>system\nSys<|im_end|>\n<|im_start|>user\n<|vision_start|><|image_pad|><|vision_end|>\nWhat?<|im_end|>\n<|im_start|>assistant\nYes<|im_end|>\n"
         );
         assert_eq!(&r.text[r.train[0].clone()], "Yes<|im_end|>");
-        let lead = render(None, &turns[1..].to_vec(), &[]).unwrap();
+        let lead = render("", &turns[1..].to_vec(), &[]).unwrap();
         assert!(lead.text.starts_with("<|im_start|>assistant"));
-        assert!(render(None, &turns, &[]).is_err());
+        assert!(render("", &turns, &[]).is_err());
         let untagged = vec![("user".to_string(), "Q".to_string())];
-        let u = render(None, &untagged, &[3, 5]).unwrap();
+        let u = render("", &untagged, &[3, 5]).unwrap();
         assert_eq!(
             u.text,
             "<|im_start|>user\n<|vision_start|><|image_pad|><|vision_end|><|vision_start|><|image_pad|><|vision_end|>Q<|im_end|>\n"

@@ -149,10 +149,10 @@ impl<'a> MixJob<'a> {
 
     /// How `tokens` was counted (FORMAT.md, `mixed_samples`).
     fn token_rule(&self, t: &TokenConfig) -> Value {
-        match (&t.vlm, self.mixer.description().get("vlm")) {
-            (Some(v), Some(d)) => json!({
+        match (&t.vlm, self.mixer.vlm()) {
+            (Some(v), Some(c)) => json!({
                 "rule": "exact",
-                "tokenizer_xxh3": d["tokenizer_xxh3"],
+                "tokenizer_xxh3": c.tokenizer_xxh3,
                 "template": v.template,
                 "system": v.system,
                 "vision": v.vision,
@@ -307,11 +307,20 @@ pub fn write_stream(
     exec: &dyn Executor,
     run: &RunOptions,
 ) -> Result<JobReport, MixError> {
+    prepare_output(mixer, out, "stream")?;
+    let job = MixJob::new(mixer, out, opts)?;
+    let dir = out.join(records::JOBS_DIR).join(MIX_JOB_DIR);
+    Ok(jobs::run(&job, &dir, exec, run)?)
+}
+
+/// Creates `out`, refusing a source folder of `mixer` (a job clears its
+/// output's shards before writing; `what` names the output in the error).
+pub(crate) fn prepare_output(mixer: &Mixer, out: &Path, what: &str) -> Result<(), MixError> {
     for s in mixer.sources() {
         if let (Ok(a), Ok(b)) = (s.path.canonicalize(), out.canonicalize()) {
             if a == b {
                 return Err(MixError::Invalid(format!(
-                    "{}: the stream must not be written into source `{}`",
+                    "{}: the {what} must not be written into source `{}`",
                     out.display(),
                     s.id
                 )));
@@ -321,8 +330,5 @@ pub fn write_stream(
     std::fs::create_dir_all(out).map_err(|e| MixError::Io {
         path: out.to_path_buf(),
         source: e,
-    })?;
-    let job = MixJob::new(mixer, out, opts)?;
-    let dir = out.join(records::JOBS_DIR).join(MIX_JOB_DIR);
-    Ok(jobs::run(&job, &dir, exec, run)?)
+    })
 }

@@ -60,7 +60,8 @@ pub struct PackJob<'a> {
     pack: PackConfig,
     /// First stream position of every output step, and the end.
     starts: Vec<u64>,
-    counter: VlmCounter,
+    /// The mixer's: the tokenizer that counted the stream encodes it.
+    counter: &'a VlmCounter,
     out: PathBuf,
     schema: SchemaRef,
     inputs: Vec<InputFile>,
@@ -72,7 +73,7 @@ impl<'a> PackJob<'a> {
         let pack = cfg.pack.clone().ok_or_else(|| {
             MixError::config("pack", "add a [pack] table (max_len = ...) to pack a stage")
         })?;
-        let vlm = cfg.tokens.vlm.as_ref().ok_or_else(|| {
+        let counter = mixer.vlm().ok_or_else(|| {
             MixError::config(
                 "tokens.vlm",
                 "packing tokenizes: add [tokens.vlm] with the model's tokenizer",
@@ -96,7 +97,7 @@ impl<'a> PackJob<'a> {
             cfg,
             pack,
             starts,
-            counter: VlmCounter::open(vlm, &cfg.tokens)?,
+            counter,
             out: out.to_path_buf(),
             schema: packed_schema(),
             inputs: crate::job::source_inputs(mixer)?,
@@ -113,13 +114,7 @@ impl<'a> PackJob<'a> {
 
     /// Ids and labels of one sample, checked against the stream's count.
     fn encode(&self, s: &Sample, images: &mut ImageTokens) -> Result<(Vec<u32>, Vec<i32>), String> {
-        let per: Vec<u64> = s
-            .body
-            .observations
-            .iter()
-            .map(|o| images.of(o))
-            .collect::<Result<_, _>>()?;
-        let r = self.counter.render(s.body, &per)?;
+        let r = self.counter.render(s.body, images)?;
         let e = self.counter.encoder().encode(&r)?;
         if e.ids.len() as u64 != s.body.tokens {
             return Err(format!(
@@ -387,10 +382,7 @@ pub fn write_packed(
     exec: &dyn Executor,
     run: &RunOptions,
 ) -> Result<JobReport, MixError> {
-    std::fs::create_dir_all(out).map_err(|e| MixError::Io {
-        path: out.to_path_buf(),
-        source: e,
-    })?;
+    crate::job::prepare_output(mixer, out, "packed dataset")?;
     let job = PackJob::new(mixer, cfg, out)?;
     let dir = out.join(records::JOBS_DIR).join(PACK_JOB_DIR);
     Ok(jobs::run(&job, &dir, exec, run)?)

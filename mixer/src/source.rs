@@ -96,9 +96,18 @@ impl VlmCounter {
         &self.encoder
     }
 
-    /// The sample as the VLM reads it (`image_tokens` per observation).
-    pub fn render(&self, s: &SampleBody, image_tokens: &[u64]) -> Result<chat::Rendered, String> {
-        chat::render(Some(&self.system), &s.conversation, image_tokens)
+    /// The sample as the VLM reads it, its images sized by `images`.
+    pub fn render(
+        &self,
+        s: &SampleBody,
+        images: &mut ImageTokens,
+    ) -> Result<chat::Rendered, String> {
+        let per: Vec<u64> = s
+            .observations
+            .iter()
+            .map(|o| images.of(o))
+            .collect::<Result<_, _>>()?;
+        chat::render(&self.system, &s.conversation, &per)
     }
 
     /// Action ids that sit outside the rendered text (none when the
@@ -121,13 +130,7 @@ impl VlmCounter {
                 row: row as u64,
                 reason,
             };
-            let per: Vec<u64> = s
-                .observations
-                .iter()
-                .map(|o| images.of(o))
-                .collect::<Result<_, _>>()
-                .map_err(record)?;
-            let r = self.render(s, &per).map_err(record)?;
+            let r = self.render(s, &mut images).map_err(record)?;
             s.tokens = self.encoder.count(&r).map_err(record)? + self.extra_ids(s).len() as u64;
         }
         Ok(())

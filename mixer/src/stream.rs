@@ -97,22 +97,26 @@ pub struct Mixer {
     table: QuotaTable,
     config_hash: String,
     description: Value,
+    /// The exact counter of `[tokens.vlm]`, kept for whoever encodes the
+    /// stream (`pipeline pack`).
+    vlm: Option<Arc<VlmCounter>>,
 }
 
 impl Mixer {
     /// Loads (and checksums) the stage's sources, then plans the stream.
     pub fn open(cfg: &MixConfig, stage: u32) -> Result<Self, MixError> {
         let st = cfg.stage(stage)?;
-        let counter = match &cfg.tokens.vlm {
-            Some(v) => Some(VlmCounter::open(v, &cfg.tokens)?),
-            None => None,
-        };
+        let counter = open_counter(cfg)?;
         let mut loaded = Vec::new();
         for s in &st.sources {
             let def = cfg.source_def(&s.source);
-            loaded.push(Arc::new(load_counted(def, &cfg.tokens, counter.as_ref())?));
+            loaded.push(Arc::new(load_counted(
+                def,
+                &cfg.tokens,
+                counter.as_deref(),
+            )?));
         }
-        Self::with_sources(cfg, stage, loaded)
+        Self::planned(cfg, stage, loaded, counter)
     }
 
     /// Plans the stream over already loaded sources (in the stage's order).
@@ -120,6 +124,15 @@ impl Mixer {
         cfg: &MixConfig,
         stage: u32,
         sources: Vec<Arc<LoadedSource>>,
+    ) -> Result<Self, MixError> {
+        Self::planned(cfg, stage, sources, open_counter(cfg)?)
+    }
+
+    fn planned(
+        cfg: &MixConfig,
+        stage: u32,
+        sources: Vec<Arc<LoadedSource>>,
+        vlm: Option<Arc<VlmCounter>>,
     ) -> Result<Self, MixError> {
         cfg.validate()?;
         let st = cfg.stage(stage)?;
@@ -283,7 +296,7 @@ impl Mixer {
             })
             .collect();
         let seed = st.seed.unwrap_or(cfg.seed);
-        let description = stream_description(cfg, st, seed, steps, &sources)?;
+        let description = stream_description(cfg, st, seed, steps, &sources, vlm.as_deref());
         let config_hash = jobs::config_hash(&description);
         Ok(Mixer {
             stage,
@@ -298,6 +311,7 @@ impl Mixer {
             table,
             config_hash,
             description,
+            vlm,
         })
     }
 
@@ -338,6 +352,11 @@ impl Mixer {
         &self.config_hash
     }
     /// The canonical JSON hashed into [`Mixer::config_hash`].
+    /// The exact token counter, when the config has `[tokens.vlm]`.
+    pub fn vlm(&self) -> Option<&VlmCounter> {
+        self.vlm.as_deref()
+    }
+
     pub fn description(&self) -> &Value {
         &self.description
     }
@@ -546,7 +565,8 @@ fn stream_description(
     seed: u64,
     steps: u64,
     sources: &[Arc<LoadedSource>],
-) -> Result<Value, MixError> {
+    vlm: Option<&VlmCounter>,
+) -> Value {
     let mut d = json!({
         "stage": st,
         "seed": seed,
@@ -564,14 +584,22 @@ fn stream_description(
     // Exact counts steer token weighting: the stream names the tokenizer
     // by content and each source's total, so a change of either is a new
     // stream.
-    if let Some(v) = &cfg.tokens.vlm {
-        let (_, xxh3) = shards::fsio::file_xxh3(&v.tokenizer)?;
+    if let Some(v) = vlm {
         d["vlm"] = json!({
-            "tokenizer_xxh3": xxh3,
+            "tokenizer_xxh3": v.tokenizer_xxh3,
             "source_tokens": sources.iter().map(|s| s.samples.iter().map(|x| x.tokens).sum::<u64>()).collect::<Vec<_>>(),
         });
     }
-    Ok(d)
+    d
+}
+
+/// The exact counter of `[tokens.vlm]` (the tokenizer loaded once per mix).
+fn open_counter(cfg: &MixConfig) -> Result<Option<Arc<VlmCounter>>, MixError> {
+    cfg.tokens
+        .vlm
+        .as_ref()
+        .map(|v| VlmCounter::open(v, &cfg.tokens).map(Arc::new))
+        .transpose()
 }
 
 #[cfg(test)]

@@ -47,7 +47,19 @@ fn first_free_id(t: &Tokenizer) -> u64 {
 /// offset on a used id, a gap before it, or a base that already has them.
 pub fn with_action_tokens(base: &Path, offset: u64, count: u64) -> Result<Tokenizer, MixError> {
     let mut t = load(base)?;
-    let free = first_free_id(&t);
+    add_action_tokens(&mut t, base, offset, count)?;
+    Ok(t)
+}
+
+/// Adds the action tokens to `t` (loaded from `base`); returns the ids the
+/// base used.
+fn add_action_tokens(
+    t: &mut Tokenizer,
+    base: &Path,
+    offset: u64,
+    count: u64,
+) -> Result<u64, MixError> {
+    let free = first_free_id(t);
     let refuse = |reason: String| MixError::Config {
         field: "tokens.action_offset".into(),
         reason: format!("{reason} (base {})", base.display()),
@@ -83,7 +95,7 @@ pub fn with_action_tokens(base: &Path, offset: u64, count: u64) -> Result<Tokeni
             return Err(refuse(format!("{} landed on id {id:?}", action_token(c))));
         }
     }
-    Ok(t)
+    Ok(free)
 }
 
 /// Writes `base` plus the action tokens at `offset..offset + count` to `out`.
@@ -93,8 +105,8 @@ pub fn export_action_vocab(
     count: u64,
     out: &Path,
 ) -> Result<ActionVocab, MixError> {
-    let base_ids = first_free_id(&load(base)?);
-    let t = with_action_tokens(base, offset, count)?;
+    let mut t = load(base)?;
+    let base_ids = add_action_tokens(&mut t, base, offset, count)?;
     let text = t.to_string(false).map_err(|e| MixError::ConfigFile {
         path: out.to_path_buf(),
         reason: e.to_string(),

@@ -201,3 +201,64 @@ fn a_sorting_warning_is_printed_once_per_topic_and_recording() {
     let w = "topic /franka/joint_states: 2 messages out of time order (sorted)";
     assert_eq!(err.matches(w).count(), 1, "{err}");
 }
+
+#[test]
+fn camera_topics_become_frame_references_equal_to_rosbags() {
+    let t = tempfile::tempdir().unwrap();
+    let script = repo().join("tests/python/camera_bag.py");
+    let w = std::process::Command::new(python())
+        .arg(&script)
+        .args(["write", t.path().to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert!(w.status.success(), "{}", text(&w));
+    let cfg = t.path().join("cam.toml");
+    let toml = format!(
+        r#"
+[[sources]]
+name = "cam"
+type = "bag"
+path = "{}"
+embodiment = "franka_panda"
+fps = 50.0
+instruction = "look"
+[sources.bag]
+cameras = ["/camera/image_raw/compressed"]
+[[sources.bag.action]]
+topic = "/arm/joint_states"
+field = "position"
+names = ["j0", "j1", "j2"]
+slots = ["right_arm.0-2"]
+[chunk]
+horizon = 10
+"#,
+        t.path().display()
+    );
+    std::fs::write(&cfg, toml).unwrap();
+    let out = t.path().join("out");
+    let o = ingest(&cfg, &out, &[]);
+    assert!(o.status.success(), "{}", text(&o));
+    let c = std::process::Command::new(python())
+        .arg(&script)
+        .args(["check", out.to_str().unwrap()])
+        .arg(t.path().join("cam_bag"))
+        .output()
+        .unwrap();
+    assert!(c.status.success(), "{}", text(&c));
+    println!("{}", String::from_utf8_lossy(&c.stdout).trim());
+    // A camera topic the recording lacks is named with the topics it has.
+    let bad = t.path().join("bad.toml");
+    let cfg_text = std::fs::read_to_string(&cfg).unwrap();
+    std::fs::write(
+        &bad,
+        cfg_text.replace("/camera/image_raw/compressed", "/cam/none"),
+    )
+    .unwrap();
+    let o = ingest(&bad, &t.path().join("bad-out"), &[]);
+    assert!(!o.status.success(), "{}", text(&o));
+    assert!(
+        text(&o).contains("topic /cam/none is not in the recording"),
+        "{}",
+        text(&o)
+    );
+}

@@ -388,6 +388,7 @@ impl LeRobot {
                         path,
                         time_offset: 0.0,
                         fps,
+                        recorded: Vec::new(),
                     });
                 }
             }
@@ -509,6 +510,7 @@ impl LeRobot {
                                 path,
                                 time_offset: from[row],
                                 fps,
+                                recorded: Vec::new(),
                             });
                         }
                     }

@@ -38,6 +38,46 @@ pub struct VideoStream {
     /// Time of the episode's first frame within the video file (seconds).
     pub time_offset: f64,
     pub fps: f64,
+    /// Frames recorded at their own times (a recording's camera topic), in
+    /// time order. Empty: a video at a constant `fps` from `time_offset`.
+    pub recorded: Vec<RecordedFrame>,
+}
+
+/// One camera message of a recording: when it applies and how to find it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RecordedFrame {
+    /// On the episode's clock (seconds from its first step).
+    pub time: f64,
+    /// Index of the message on its topic.
+    pub index: i64,
+    /// Its log time (seconds since the Unix epoch), the key to seek by.
+    pub log_time: f64,
+}
+
+impl VideoStream {
+    /// The frame shown at episode time `t`: in a video, the frame at that
+    /// time; of recorded frames, the latest at or before `t` (the first one
+    /// for steps before any arrived), since that is what a policy running
+    /// then would have seen.
+    pub fn frame_at(&self, t: f64) -> records::chunks::VideoFrame<'_> {
+        let (frame_index, timestamp) = match self.recorded.as_slice() {
+            [] => {
+                let t = self.time_offset + t;
+                ((t * self.fps).round() as i64, t)
+            }
+            frames => {
+                let after = frames.partition_point(|f| f.time <= t + 1e-9);
+                let f = frames[after.saturating_sub(1)];
+                (f.index, f.log_time)
+            }
+        };
+        records::chunks::VideoFrame {
+            camera: &self.camera,
+            path: &self.path,
+            frame_index,
+            timestamp,
+        }
+    }
 }
 
 /// A language-annotated sub-task span (inclusive start, exclusive end frame).

@@ -1012,6 +1012,7 @@ impl Rlds {
                 path: format!("{rel}#{local}"),
                 time_offset: 0.0,
                 fps: self.fps,
+                recorded: Vec::new(),
             })
             .collect();
         let episode = Episode {

@@ -136,15 +136,7 @@ impl<'a> UnifiedEpisode<'a> {
         let video: Vec<VideoFrame> = e
             .videos
             .iter()
-            .map(|v| {
-                let t = v.time_offset + e.timestamps[s];
-                VideoFrame {
-                    camera: &v.camera,
-                    path: &v.path,
-                    frame_index: (t * v.fps).round() as i64,
-                    timestamp: t,
-                }
-            })
+            .map(|v| v.frame_at(e.timestamps[s]))
             .collect();
         builder.push(&ChunkRow {
             dataset: self.dataset,

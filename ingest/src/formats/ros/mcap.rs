@@ -3,8 +3,11 @@
 //! The `mcap` crate parses records, decompresses chunks and checks their
 //! CRCs; offsets, lengths and chunk order are handled here so that every
 //! failure names its byte offset and no length read from the file is used
-//! before it is checked against the file. The file is read into memory
-//! whole when opened (the bag's size bounds the memory a reader needs).
+//! before it is checked against the file. The file is never read whole:
+//! opening reads the footer and the summary section, and reading fetches one
+//! chunk at a time at its offset, so memory is bounded by the largest chunk
+//! (and the messages of chunks overlapping in time), not by the recording:
+//! a recording of tens of GB reads like one of a few MB.
 //! With a summary section the chunk indexes drive reading: chunks are
 //! visited by start time and their messages merged, so chunks that overlap
 //! in time still come out in log-time order without sorting every message.
@@ -78,11 +81,136 @@ impl Channel {
     }
 }
 
+/// Where a file's bytes come from: the file itself, read a range at a
+/// time, or a buffer already in memory (a file-compressed ROS 2 bag).
+enum Backing {
+    File {
+        file: std::fs::File,
+        len: u64,
+        /// Bytes read so far (what opening and reading cost, for tests and
+        /// the debug log).
+        fetched: std::sync::atomic::AtomicU64,
+    },
+    Memory(Vec<u8>),
+}
+
+impl Backing {
+    /// Bytes read from the file so far (`None` for a buffer in memory).
+    fn fetched(&self) -> Option<u64> {
+        match self {
+            Backing::File { fetched, .. } => {
+                Some(fetched.load(std::sync::atomic::Ordering::Relaxed))
+            }
+            Backing::Memory(_) => None,
+        }
+    }
+
+    fn len(&self) -> u64 {
+        match self {
+            Backing::File { len, .. } => *len,
+            Backing::Memory(b) => b.len() as u64,
+        }
+    }
+
+    /// `len` bytes at `offset`; a range past the end is an error, checked
+    /// before anything is allocated.
+    fn read_at(&self, offset: u64, len: u64) -> Result<Cow<'_, [u8]>, String> {
+        let size = self.len();
+        let r = span(offset, len, size as usize).ok_or_else(|| {
+            format!("{len} bytes at byte {offset} run past the end of the file ({size} bytes)")
+        })?;
+        match self {
+            Backing::Memory(b) => Ok(Cow::Borrowed(&b[r])),
+            Backing::File { file, fetched, .. } => {
+                let mut out = vec![0u8; r.len()];
+                read_exact_at(file, &mut out, offset).map_err(|e| e.to_string())?;
+                fetched.fetch_add(len, std::sync::atomic::Ordering::Relaxed);
+                Ok(Cow::Owned(out))
+            }
+        }
+    }
+
+    /// The summary section, found from the footer (reads only its bytes).
+    fn summary(&self) -> Result<Option<mcap::Summary>, String> {
+        use mcap::sans_io::{SummaryReadEvent, SummaryReader, SummaryReaderOptions};
+        let mut reader = SummaryReader::new_with_options(
+            SummaryReaderOptions::default().with_file_size(self.len()),
+        );
+        let mut pos = 0u64;
+        while let Some(event) = reader.next_event() {
+            match event.map_err(|e| e.to_string())? {
+                SummaryReadEvent::ReadRequest(n) => {
+                    // Past the end a read is empty, as with a file: the
+                    // reader then reports the file as cut short.
+                    let n = (n as u64).min(self.len().saturating_sub(pos));
+                    let bytes = if n == 0 {
+                        Cow::Borrowed(&[][..])
+                    } else {
+                        self.read_at(pos, n)?
+                    };
+                    reader.insert(bytes.len()).copy_from_slice(&bytes);
+                    reader.notify_read(bytes.len());
+                    pos += n;
+                }
+                SummaryReadEvent::SeekRequest(to) => {
+                    pos = match to {
+                        std::io::SeekFrom::Start(p) => Some(p),
+                        std::io::SeekFrom::End(d) => self.len().checked_add_signed(d),
+                        std::io::SeekFrom::Current(d) => pos.checked_add_signed(d),
+                    }
+                    .ok_or("the footer points before the start of the file")?;
+                    reader.notify_seeked(pos);
+                }
+            }
+        }
+        Ok(reader.finish())
+    }
+
+    /// One whole top-level record at `offset` of `len` bytes (opcode and
+    /// length included), checked to be an `opcode` record of that length.
+    fn record_at(&self, offset: u64, len: u64, opcode: u8) -> Result<Cow<'_, [u8]>, String> {
+        let rec = self.read_at(offset, len)?;
+        if rec.len() < 9 || rec[0] != opcode {
+            return Err(format!(
+                "byte {offset} is not a record of opcode {opcode:#04x}"
+            ));
+        }
+        let body = u64::from_le_bytes(rec[1..9].try_into().unwrap_or_default());
+        if body != rec.len() as u64 - 9 {
+            return Err(format!(
+                "record at byte {offset} is {body} bytes long, its index says {}",
+                rec.len() - 9
+            ));
+        }
+        Ok(rec)
+    }
+}
+
+#[cfg(unix)]
+fn read_exact_at(file: &std::fs::File, buf: &mut [u8], offset: u64) -> std::io::Result<()> {
+    std::os::unix::fs::FileExt::read_exact_at(file, buf, offset)
+}
+
+#[cfg(windows)]
+fn read_exact_at(file: &std::fs::File, mut buf: &mut [u8], mut offset: u64) -> std::io::Result<()> {
+    use std::os::windows::fs::FileExt;
+    while !buf.is_empty() {
+        match file.seek_read(buf, offset)? {
+            0 => return Err(std::io::ErrorKind::UnexpectedEof.into()),
+            n => {
+                buf = &mut buf[n..];
+                offset += n as u64;
+            }
+        }
+    }
+    Ok(())
+}
+
 /// An opened MCAP file: its channels, metadata and a way to stream its
 /// messages. Shared by [`McapBag`] and the ROS 2 bag reader.
 pub(crate) struct McapFile {
     path: PathBuf,
-    buf: Vec<u8>,
+    data: Backing,
     /// Chunk indexes from the summary; `None` reads linearly.
     chunks: Option<Vec<ChunkIndex>>,
     pub channels: BTreeMap<u16, Channel>,
@@ -104,17 +232,24 @@ fn span(offset: u64, len: u64, size: usize) -> Option<std::ops::Range<usize>> {
 
 impl McapFile {
     pub(crate) fn open(path: &Path) -> Result<McapFile, RosError> {
-        let buf = std::fs::read(path).map_err(|e| RosError::io(path, e))?;
-        Self::from_bytes(path, buf)
+        let file = std::fs::File::open(path).map_err(|e| RosError::io(path, e))?;
+        let len = file.metadata().map_err(|e| RosError::io(path, e))?.len();
+        let fetched = Default::default();
+        Self::from_backing(path, Backing::File { file, len, fetched })
     }
 
     pub(crate) fn from_bytes(path: &Path, buf: Vec<u8>) -> Result<McapFile, RosError> {
-        if !buf.starts_with(MAGIC) {
+        Self::from_backing(path, Backing::Memory(buf))
+    }
+
+    fn from_backing(path: &Path, data: Backing) -> Result<McapFile, RosError> {
+        let magic = data.read_at(0, MAGIC.len() as u64);
+        if magic.as_deref().ok() != Some(MAGIC) {
             return Err(container(path, 0, "not an MCAP file (bad magic)"));
         }
         let mut f = McapFile {
             path: path.to_path_buf(),
-            buf,
+            data,
             chunks: None,
             channels: BTreeMap::new(),
             metadata: BTreeMap::new(),
@@ -139,10 +274,8 @@ impl McapFile {
     /// Loads channels, metadata and chunk indexes from the summary.
     /// `Ok(false)`: there is no summary (or it does not index the chunks).
     fn read_summary(&mut self) -> Result<bool, String> {
-        let summary = match mcap::Summary::read(&self.buf) {
-            Ok(Some(s)) => s,
-            Ok(None) => return Ok(false),
-            Err(e) => return Err(e.to_string()),
+        let Some(summary) = self.data.summary()? else {
+            return Ok(false);
         };
         let counts = summary
             .stats
@@ -154,17 +287,13 @@ impl McapFile {
             return Ok(false);
         }
         for c in summary.chunk_indexes.iter() {
-            let r =
-                span(c.chunk_start_offset, c.chunk_length, self.buf.len()).ok_or_else(|| {
-                    format!(
-                        "chunk index at byte {} points past the end",
-                        c.chunk_start_offset
-                    )
-                })?;
-            if self.buf[r.start] != op::CHUNK {
+            let at = c.chunk_start_offset;
+            if span(at, c.chunk_length, self.data.len() as usize).is_none() {
+                return Err(format!("chunk index at byte {at} points past the end"));
+            }
+            if self.data.read_at(at, 1)?[0] != op::CHUNK {
                 return Err(format!(
-                    "chunk index points at byte {} which is not a chunk",
-                    r.start
+                    "chunk index points at byte {at} which is not a chunk"
                 ));
             }
         }
@@ -187,25 +316,29 @@ impl McapFile {
             );
         }
         for m in &summary.metadata_indexes {
-            span(m.offset, m.length, self.buf.len()).ok_or_else(|| {
-                format!("metadata index at byte {} points past the end", m.offset)
-            })?;
-            let rec = mcap::read::metadata(&self.buf, m)
-                .map_err(|e| format!("metadata record at byte {}: {e}", m.offset))?;
-            for (k, v) in rec.metadata {
-                self.metadata.insert(format!("{}.{k}", rec.name), v);
+            let rec = self.data.record_at(m.offset, m.length, op::METADATA)?;
+            match mcap::parse_record(op::METADATA, &rec[9..]) {
+                Ok(Record::Metadata(rec)) => {
+                    for (k, v) in rec.metadata {
+                        self.metadata.insert(format!("{}.{k}", rec.name), v);
+                    }
+                }
+                Ok(_) => return Err(format!("byte {} is not a metadata record", m.offset)),
+                Err(e) => return Err(format!("metadata record at byte {}: {e}", m.offset)),
             }
         }
         for a in &summary.attachment_indexes {
-            span(a.offset, a.length, self.buf.len()).ok_or_else(|| {
-                format!("attachment index at byte {} points past the end", a.offset)
-            })?;
-            let att = mcap::read::attachment(&self.buf, a)
-                .map_err(|e| format!("attachment at byte {}: {e}", a.offset))?;
-            self.metadata.insert(
-                format!("attachment.{}", att.name),
-                attachment_summary(&att.data),
-            );
+            let rec = self.data.record_at(a.offset, a.length, op::ATTACHMENT)?;
+            match mcap::parse_record(op::ATTACHMENT, &rec[9..]) {
+                Ok(Record::Attachment { header, data, .. }) => {
+                    self.metadata.insert(
+                        format!("attachment.{}", header.name),
+                        attachment_summary(&data),
+                    );
+                }
+                Ok(_) => return Err(format!("byte {} is not an attachment", a.offset)),
+                Err(e) => return Err(format!("attachment at byte {}: {e}", a.offset)),
+            }
         }
         self.chunks = Some(summary.chunk_indexes);
         Ok(true)
@@ -219,8 +352,7 @@ impl McapFile {
         let mut channels: BTreeMap<u16, records::Channel> = BTreeMap::new();
         let mut metadata = BTreeMap::new();
         let path = self.path.clone();
-        let buf = std::mem::take(&mut self.buf);
-        let res = walk(&path, &buf, &mut |offset, rec| {
+        let res = walk(&path, &self.data, &mut |offset, rec| {
             match rec {
                 Record::Schema { header, data } => {
                     schemas.insert(header.id, (header.name, header.encoding, data.to_vec()));
@@ -250,7 +382,6 @@ impl McapFile {
             }
             Ok(())
         });
-        self.buf = buf;
         res?;
         self.channels = channels
             .into_values()
@@ -305,7 +436,7 @@ impl McapFile {
             None => {
                 // Linear fallback: collect, then order by log time (stable).
                 let mut msgs: Vec<(u64, u16, Vec<u8>)> = Vec::new();
-                walk(&self.path, &self.buf, &mut |offset, rec| {
+                walk(&self.path, &self.data, &mut |offset, rec| {
                     if let Record::Message { header, data } = rec {
                         if !self.channels.contains_key(&header.channel_id) {
                             return Err(container(
@@ -334,27 +465,10 @@ impl McapFile {
         filter: &BTreeSet<u16>,
     ) -> Result<Vec<(u64, u16, Vec<u8>)>, RosError> {
         let off = c.chunk_start_offset;
-        let r = span(off, c.chunk_length, self.buf.len())
-            .ok_or_else(|| container(&self.path, off, "chunk runs past the end of the file"))?;
-        let rec = &self.buf[r];
-        if rec.len() < 9 || rec[0] != op::CHUNK {
-            return Err(container(
-                &self.path,
-                off,
-                "chunk index does not point at a chunk record",
-            ));
-        }
-        let len = u64::from_le_bytes(rec[1..9].try_into().unwrap_or_default());
-        if len != rec.len() as u64 - 9 {
-            return Err(container(
-                &self.path,
-                off,
-                format!(
-                    "chunk record length {len} disagrees with the chunk index ({})",
-                    rec.len() - 9
-                ),
-            ));
-        }
+        let rec = self
+            .data
+            .record_at(off, c.chunk_length, op::CHUNK)
+            .map_err(|reason| container(&self.path, off, format!("chunk index: {reason}")))?;
         let (header, data) = match mcap::parse_record(op::CHUNK, &rec[9..]) {
             Ok(Record::Chunk { header, data }) => (header, data),
             Ok(_) => return Err(container(&self.path, off, "not a chunk record")),
@@ -491,54 +605,57 @@ fn read_bounded(r: impl std::io::Read, limit: u64) -> Result<Vec<u8>, String> {
 }
 
 /// Walks the top-level records after the magic, with their offsets,
-/// descending into chunks, up to the footer.
+/// descending into chunks, up to the footer. Reads one record at a time.
 fn walk(
     path: &Path,
-    buf: &[u8],
+    data: &Backing,
     f: &mut dyn FnMut(u64, Record<'_>) -> Result<(), RosError>,
 ) -> Result<(), RosError> {
-    let mut pos = MAGIC.len();
+    let size = data.len();
+    let mut pos = MAGIC.len() as u64;
     loop {
-        if pos == buf.len() {
+        if pos == size {
             return Err(container(
                 path,
-                pos as u64,
+                pos,
                 "file ends without a footer (truncated?)",
             ));
         }
-        if buf.len() - pos < 9 {
+        if size - pos < 9 {
             return Err(container(
                 path,
-                pos as u64,
-                format!("record header cut off ({} bytes left)", buf.len() - pos),
+                pos,
+                format!("record header cut off ({} bytes left)", size - pos),
             ));
         }
-        let opcode = buf[pos];
-        let len = u64::from_le_bytes(buf[pos + 1..pos + 9].try_into().unwrap_or_default());
-        let body = span(pos as u64 + 9, len, buf.len()).ok_or_else(|| {
-            container(
+        let head = data.read_at(pos, 9).map_err(|e| container(path, pos, e))?;
+        let opcode = head[0];
+        let len = u64::from_le_bytes(head[1..9].try_into().unwrap_or_default());
+        if span(pos + 9, len, size as usize).is_none() {
+            return Err(container(
                 path,
-                pos as u64,
+                pos,
                 format!(
-                    "record (opcode {opcode:#04x}) of {len} bytes runs past the end of the file ({} bytes)",
-                    buf.len()
+                    "record (opcode {opcode:#04x}) of {len} bytes runs past the end of the file ({size} bytes)"
                 ),
-            )
-        })?;
-        let body = &buf[body];
-        let rec = mcap::parse_record(opcode, body)
-            .map_err(|e| container(path, pos as u64, format!("record {opcode:#04x}: {e}")))?;
+            ));
+        }
+        let body = data
+            .read_at(pos + 9, len)
+            .map_err(|e| container(path, pos, e))?;
+        let rec = mcap::parse_record(opcode, &body)
+            .map_err(|e| container(path, pos, format!("record {opcode:#04x}: {e}")))?;
         match rec {
             Record::Footer(_) => return Ok(()),
             Record::Chunk { header, data } => {
                 let data: Cow<'_, [u8]> = data;
-                chunk_records(path, pos as u64, header, &data, &mut |r| {
-                    f(pos as u64, r).map_err(|e| e.to_string())
+                chunk_records(path, pos, header, &data, &mut |r| {
+                    f(pos, r).map_err(|e| e.to_string())
                 })?;
             }
-            other => f(pos as u64, other)?,
+            other => f(pos, other)?,
         }
-        pos = pos + 9 + body.len();
+        pos += 9 + len;
     }
 }
 
@@ -583,9 +700,17 @@ impl Iterator for Indexed<'_> {
                 }
             }
         }
-        self.heap
-            .pop()
-            .map(|Reverse((t, _, _, ch, d))| Ok((ch, t, d)))
+        let next = self.heap.pop();
+        if next.is_none() {
+            if let Some(read) = self.file.data.fetched() {
+                tracing::debug!(
+                    "{}: {read} of {} bytes read",
+                    self.file.path.display(),
+                    self.file.data.len()
+                );
+            }
+        }
+        next.map(|Reverse((t, _, _, ch, d))| Ok((ch, t, d)))
     }
 }
 
@@ -757,6 +882,43 @@ mod tests {
             .unwrap();
         assert_eq!(only_a.len(), 100);
         assert!(bag.messages(&[9]).is_err());
+    }
+
+    #[test]
+    fn a_file_on_disk_is_read_by_its_index_a_chunk_at_a_time() {
+        let bytes = write_mcap(4000, 4096, Some(mcap::Compression::Zstd));
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("t.mcap");
+        std::fs::write(&path, &bytes).unwrap();
+        let disk = McapBag::open(&path).unwrap();
+        let opened = disk.file.data.fetched().unwrap();
+        let chunks = disk.file.chunks.as_ref().map_or(0, Vec::len);
+        assert!(chunks > 10, "{chunks} chunks");
+        // Opening reads the footer, the summary and one byte per chunk.
+        assert!(
+            opened < bytes.len() as u64 / 4,
+            "opening read {opened} of {} bytes",
+            bytes.len()
+        );
+        let msgs = all(&disk).unwrap();
+        assert_eq!(msgs, all(&open_bytes(bytes.clone()).unwrap()).unwrap());
+        assert_eq!(msgs.len(), 4000);
+        // Every chunk once, nothing more.
+        let read = disk.file.data.fetched().unwrap() - opened;
+        let chunk_bytes: u64 = disk
+            .file
+            .chunks
+            .iter()
+            .flatten()
+            .map(|c| c.chunk_length)
+            .sum();
+        assert_eq!(read, chunk_bytes);
+        assert_eq!(disk.metadata()["robot.name"], "wx200");
+        // Cut short on disk: read linearly, record by record, as in memory.
+        std::fs::write(&path, &bytes[..bytes.len() - 1]).unwrap();
+        let cut = McapBag::open(&path).unwrap();
+        assert!(cut.file.chunks.is_none());
+        assert_eq!(all(&cut).unwrap(), msgs);
     }
 
     /// Offset of the first chunk record.

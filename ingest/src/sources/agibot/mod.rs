@@ -477,6 +477,7 @@ impl Agibot {
                 path: format!("observations/{ep_dir}/videos/{name}"),
                 time_offset: 0.0,
                 fps: self.fps,
+                recorded: Vec::new(),
             });
         }
         let episode = Episode {

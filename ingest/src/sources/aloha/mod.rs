@@ -450,6 +450,7 @@ impl Aloha {
                 path: format!("{rel}#{IMAGES}/{cam}"),
                 time_offset: 0.0,
                 fps: self.fps,
+                recorded: Vec::new(),
             })
             .collect())
     }

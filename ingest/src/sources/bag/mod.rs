@@ -21,7 +21,7 @@ use shards::InputFile;
 
 use crate::formats::ros::decoder::{Decoder, DefinitionSource};
 use crate::formats::ros::{self, RosError, Value};
-use crate::sources::SourceInfo;
+use crate::sources::{RecordedFrame, SourceInfo, VideoStream};
 use crate::transform::resample::{self, Grid, Signal};
 use crate::{Episode, EpisodeRef, IngestError, Source, SourceConfig};
 use options::{BagOptions, Clock, TopicMap, DEFAULT_MAX_GAP};
@@ -62,6 +62,8 @@ struct Subscriptions {
     wanted: BTreeMap<u32, (Decoder, Vec<usize>)>,
     split_conn: Option<u32>,
     text_conn: Option<u32>,
+    /// Camera connections and their position in `BagOptions::cameras`.
+    cameras: BTreeMap<u32, usize>,
     /// Topic of every connection, for errors.
     topics: BTreeMap<u32, String>,
 }
@@ -71,6 +73,34 @@ struct Recorded {
     streams: Vec<Signal>,
     splits: Vec<f64>,
     texts: Vec<(f64, String)>,
+    /// Per camera topic its messages, `time` on the recording clock.
+    frames: Vec<Vec<RecordedFrame>>,
+}
+
+/// A camera message at its time on the recording clock.
+fn recorded_frame(msg: &ros::RawMessage, time: f64) -> RecordedFrame {
+    RecordedFrame {
+        time,
+        index: msg.index as i64,
+        log_time: msg.log_time as f64 * 1e-9,
+    }
+}
+
+/// The camera frames of one segment `[t0, t_end]` on the episode clock: from
+/// the latest at or before its start (else the first) to the last at or
+/// before its end.
+fn segment_frames(frames: &[RecordedFrame], t0: f64, t_end: f64) -> Vec<RecordedFrame> {
+    let start = frames
+        .partition_point(|f| f.time <= t0 + 1e-9)
+        .saturating_sub(1);
+    let end = frames.partition_point(|f| f.time <= t_end + 1e-9);
+    frames[start..end.max(start + 1).min(frames.len())]
+        .iter()
+        .map(|f| RecordedFrame {
+            time: f.time - t0,
+            ..*f
+        })
+        .collect()
 }
 
 fn missing_topic(
@@ -245,6 +275,7 @@ impl BagSource {
         let mut rec = self.collect(bag.as_ref(), &path, &maps, &subs)?;
         sort_streams(&path, r.index, &maps, &mut rec.streams)?;
         rec.texts.sort_by(|a, b| a.0.total_cmp(&b.0));
+        self.sort_frames(&path, r.index, &mut rec.frames)?;
         let grid = Grid {
             fps: self.fps,
             max_gap: self.opts.max_gap.unwrap_or(DEFAULT_MAX_GAP),
@@ -268,7 +299,8 @@ impl BagSource {
             if seg.times.len() < min_frames {
                 continue;
             }
-            let ep = self.segment_episode(r.index + k as i64, &path, &rec, &seg, &fixed_text);
+            let mut ep = self.segment_episode(r.index + k as i64, &path, &rec, &seg, &fixed_text);
+            ep.videos = self.segment_videos(r, &rec, &seg);
             ep.validate()?;
             sink(ep)?;
         }
@@ -319,6 +351,7 @@ impl BagSource {
             wanted: BTreeMap::new(),
             split_conn: None,
             text_conn: None,
+            cameras: BTreeMap::new(),
             topics: conns
                 .iter()
                 .rev()
@@ -348,6 +381,10 @@ impl BagSource {
             Some(t) => Some(add(t, None)?),
             None => None,
         };
+        for (k, topic) in self.opts.cameras.iter().enumerate() {
+            let c = add(topic, None)?;
+            subs.cameras.insert(c, k);
+        }
         subs.split_conn = split_conn;
         subs.text_conn = text_conn;
         Ok(subs)
@@ -374,6 +411,7 @@ impl BagSource {
                 .collect(),
             splits: Vec::new(),
             texts: Vec::new(),
+            frames: vec![Vec::new(); self.opts.cameras.len()],
         };
         let mut name_cache: Vec<Option<(Vec<String>, Vec<usize>)>> = vec![None; maps.len()];
         let ids: Vec<u32> = subs.wanted.keys().copied().collect();
@@ -382,16 +420,28 @@ impl BagSource {
             let Some((decoder, targets)) = subs.wanted.get(&msg.conn) else {
                 continue;
             };
-            let value = decoder.decode(&msg)?;
             let bad = |reason: String| RosError::Message {
                 path: path.to_path_buf(),
                 topic: subs.topics.get(&msg.conn).cloned().unwrap_or_default(),
                 index: msg.index,
                 reason,
             };
+            let camera = subs.cameras.get(&msg.conn).copied();
+            let only_camera = targets.is_empty()
+                && Some(msg.conn) != subs.split_conn
+                && Some(msg.conn) != subs.text_conn;
+            if let (Some(k), true, Clock::LogTime) = (camera, only_camera, self.opts.clock) {
+                // The log time is all a frame reference needs: no decoding.
+                rec.frames[k].push(recorded_frame(&msg, msg.log_time as f64 * 1e-9));
+                continue;
+            }
+            let value = decoder.decode(&msg)?;
             let t = self
-                .message_time(&msg, &value, targets.is_empty())
+                .message_time(&msg, &value, targets.is_empty() && camera.is_none())
                 .map_err(bad)?;
+            if let Some(k) = camera {
+                rec.frames[k].push(recorded_frame(&msg, t));
+            }
             if Some(msg.conn) == subs.split_conn {
                 rec.splits.push(t);
             }
@@ -455,6 +505,57 @@ impl BagSource {
             )),
             (None, None) => Ok(None),
         }
+    }
+
+    /// Camera frames in time order (by message index on ties); a camera
+    /// topic without messages is an error like an empty mapped topic.
+    fn sort_frames(
+        &self,
+        path: &Path,
+        episode: i64,
+        frames: &mut [Vec<RecordedFrame>],
+    ) -> Result<(), IngestError> {
+        for (k, f) in frames.iter_mut().enumerate() {
+            if f.is_empty() {
+                return Err(IngestError::Episode {
+                    path: path.to_path_buf(),
+                    episode,
+                    frame: None,
+                    reason: format!("camera topic {} has no messages", self.opts.cameras[k]),
+                });
+            }
+            f.sort_by(|a, b| a.time.total_cmp(&b.time).then(a.index.cmp(&b.index)));
+        }
+        Ok(())
+    }
+
+    /// Per camera topic the frames a segment's chunks reference, in the
+    /// recording named as the manifest's inputs name it.
+    fn segment_videos(
+        &self,
+        r: &EpisodeRef,
+        rec: &Recorded,
+        seg: &resample::Segment,
+    ) -> Vec<VideoStream> {
+        let file = if r.file.is_empty() {
+            let name = self.cfg.path.file_name().unwrap_or_default();
+            name.to_string_lossy().into_owned()
+        } else {
+            r.file.clone()
+        };
+        let (t0, t_end) = (seg.times[0], seg.times[seg.times.len() - 1]);
+        self.opts
+            .cameras
+            .iter()
+            .zip(&rec.frames)
+            .map(|(topic, frames)| VideoStream {
+                camera: topic.clone(),
+                path: file.clone(),
+                time_offset: 0.0,
+                fps: 0.0,
+                recorded: segment_frames(frames, t0, t_end),
+            })
+            .collect()
     }
 
     /// One resampled segment as an episode: action streams then state
@@ -634,10 +735,7 @@ impl Source for BagSource {
         }
     }
     fn describe(&self) -> Json {
-        self.info().describe(
-            "bag",
-            None,
-            serde_json::json!({
+        let mut desc = serde_json::json!({
                 "clock": self.opts.clock,
                 "resample": {
                     "rate_hz": self.fps,
@@ -656,8 +754,11 @@ impl Source for BagSource {
                 "state": self.opts.state,
                 "typestore": self.opts.typestore,
                 "recordings": self.refs.iter().map(|r| &r.file).collect::<Vec<_>>(),
-            }),
-        )
+        });
+        if !self.opts.cameras.is_empty() {
+            desc["cameras"] = serde_json::json!(self.opts.cameras);
+        }
+        self.info().describe("bag", None, desc)
     }
     fn meta_inputs(&self) -> Result<Vec<InputFile>, IngestError> {
         Ok(Vec::new())

@@ -85,6 +85,12 @@ pub struct BagOptions {
     /// bags), from a `rosbags` typestore: `ros2_humble`, `ros1_noetic`, ...
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub typestore: Option<String>,
+    /// Camera topics (`sensor_msgs/Image` or `CompressedImage`): each chunk
+    /// references, per topic, the latest frame at or before its first step
+    /// (the first frame for steps before any) by topic, message index on
+    /// the topic and log time. The images are not decoded here.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub cameras: Vec<String>,
     /// Segments shorter than this many steps are dropped (default 1).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub min_frames: Option<usize>,
@@ -188,6 +194,14 @@ impl BagOptions {
                 "instruction_topic",
                 "give instruction_topic or instruction_metadata, not both",
             ));
+        }
+        for (i, c) in self.cameras.iter().enumerate() {
+            if c.is_empty() {
+                return Err(err("cameras", "a camera topic name is required"));
+            }
+            if self.cameras[..i].contains(c) {
+                return Err(err("cameras", "a camera topic is listed twice"));
+            }
         }
         if self.min_frames == Some(0) {
             return Err(err("min_frames", "must be at least 1"));

@@ -1,0 +1,144 @@
+"""Peak memory of recording ingest against recording size (run by
+bench/recording_rss.sh).
+
+For each size, one ROS 2 bag (MCAP storage) written by rosbags' own writer:
+sensor_msgs/JointState at 500 Hz (7 arm joints) and a 30 Hz
+sensor_msgs/CompressedImage camera topic whose payloads make up the size
+(200 KiB frames, the size of a 720p JPEG). `pipeline ingest` maps the
+joint positions onto the unified slots at 50 Hz and writes 30-step chunk
+shards; its peak RSS comes from os.wait4 on the child (its own getrusage,
+the page cache is not part of it). Every binary given on the command line
+runs on the same bag, side by side, then the bag is deleted.
+
+Usage: recording_rss.py WORK_DIR SIZES_GB BIN [BIN ...]
+  SIZES_GB  comma-separated, e.g. 1,4,10
+  BIN       a pipeline binary, or NAME=PATH to label it
+Prints a table and writes WORK_DIR/recording_rss.json.
+"""
+import json
+import os
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+from rosbags.rosbag2 import StoragePlugin, Writer
+from rosbags.typesys import Stores, get_typestore
+
+T0_NS = 1_700_000_000 * 1_000_000_000
+JOINT_HZ, CAMERA_HZ = 500, 30
+FRAME_BYTES = 200 * 1024
+JOINTS = [f"panda_joint{i}" for i in range(1, 8)]
+FPS, H = 50.0, 30
+
+
+def write_bag(path: Path, size_bytes: int) -> int:
+    """A bag of about size_bytes; returns the joint-state message count."""
+    ts = get_typestore(Stores.ROS2_HUMBLE)
+    js_t, img_t = "sensor_msgs/msg/JointState", "sensor_msgs/msg/CompressedImage"
+    JointState, Image = ts.types[js_t], ts.types[img_t]
+    Header, Time = ts.types["std_msgs/msg/Header"], ts.types["builtin_interfaces/msg/Time"]
+    per_second = CAMERA_HZ * (FRAME_BYTES + 100) + JOINT_HZ * 260
+    seconds = size_bytes / per_second
+    n_joint = int(seconds * JOINT_HZ)
+    rng = np.random.default_rng(0)
+    frames = [rng.integers(0, 256, FRAME_BYTES, dtype=np.uint8) for _ in range(8)]
+    names = JOINTS
+    w = 2 * np.pi * np.array([0.20, 0.25, 0.15, 0.30, 0.35, 0.22, 0.40])
+    writer = Writer(path, version=9, storage_plugin=StoragePlugin.MCAP)
+    with writer:
+        js = writer.add_connection("/franka/joint_states", js_t, typestore=ts)
+        cam = writer.add_connection("/camera/color/image_raw/compressed", img_t, typestore=ts)
+        k_cam = 0
+        for k in range(n_joint):
+            t_ns = T0_NS + k * 1_000_000_000 // JOINT_HZ
+            # Camera frames due before this joint sample, in log-time order.
+            while T0_NS + k_cam * 1_000_000_000 // CAMERA_HZ <= t_ns:
+                c_ns = T0_NS + k_cam * 1_000_000_000 // CAMERA_HZ
+                hdr = Header(stamp=Time(sec=c_ns // 10**9, nanosec=c_ns % 10**9), frame_id="camera")
+                msg = Image(header=hdr, format="jpeg", data=frames[k_cam % len(frames)])
+                writer.write(cam, c_ns, ts.serialize_cdr(msg, img_t))
+                k_cam += 1
+            t = k / JOINT_HZ
+            pos = 0.3 * np.sin(w * t)
+            hdr = Header(stamp=Time(sec=t_ns // 10**9, nanosec=t_ns % 10**9), frame_id="")
+            msg = JointState(header=hdr, name=names, position=pos, velocity=0.3 * w * np.cos(w * t),
+                             effort=np.zeros(7))
+            writer.write(js, t_ns, ts.serialize_cdr(msg, js_t))
+    return n_joint
+
+
+def config(bag: Path, tmp: Path) -> Path:
+    cfg = tmp / "recording.toml"
+    names = json.dumps(JOINTS)
+    cfg.write_text(f"""
+[[sources]]
+name = "rec"
+type = "bag"
+path = "{bag}"
+embodiment = "franka_panda"
+fps = {FPS}
+instruction = "benchmark"
+[sources.bag]
+[[sources.bag.action]]
+topic = "/franka/joint_states"
+field = "position"
+names = {names}
+slots = ["right_arm.0-6"]
+[chunk]
+horizon = {H}
+""")
+    return cfg
+
+
+def measured(args):
+    """Run args; (peak RSS MiB, seconds, exit code), from wait4 on the child."""
+    t0 = time.time()
+    pid = os.fork()
+    if pid == 0:
+        os.environ["RUST_LOG"] = "warn"
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, 1)
+        os.execv(args[0], args)
+    _, status, usage = os.wait4(pid, 0)
+    return usage.ru_maxrss / 1024, time.time() - t0, os.waitstatus_to_exitcode(status)
+
+
+def main():
+    work, sizes, bins = Path(sys.argv[1]), sys.argv[2], sys.argv[3:]
+    work.mkdir(parents=True, exist_ok=True)
+    labelled = [b.split("=", 1) if "=" in b else (Path(b).name, b) for b in bins]
+    rows = []
+    for gb in [float(s) for s in sizes.split(",")]:
+        bag = work / f"rec_{gb:g}gb"
+        shutil.rmtree(bag, ignore_errors=True)
+        t = time.time()
+        n_joint = write_bag(bag, int(gb * 2**30))
+        size = sum(f.stat().st_size for f in bag.iterdir())
+        print(f"{size / 2**30:.2f} GiB bag ({n_joint} joint states) written in {time.time() - t:.0f} s",
+              flush=True)
+        cfg = config(bag, work)
+        for name, path in labelled:
+            out = work / "out"
+            shutil.rmtree(out, ignore_errors=True)
+            rss, secs, code = measured([path, "ingest", "--config", str(cfg), "--out", str(out),
+                                        "--no-progress"])
+            chunks = json.loads((out / "manifest.json").read_text())["total_rows"] if code == 0 else None
+            rows.append({"binary": name, "bag_gib": round(size / 2**30, 3), "joint_states": n_joint,
+                         "peak_rss_mib": round(rss, 1), "seconds": round(secs, 2), "exit": code,
+                         "chunks": chunks})
+            print(f"  {name:<12} peak RSS {rss:8.1f} MiB  {secs:7.1f} s  exit {code}  chunks {chunks}",
+                  flush=True)
+        shutil.rmtree(bag)
+        shutil.rmtree(work / "out", ignore_errors=True)
+    print(f"\n{'binary':<12}{'bag GiB':>9}{'joint states':>14}{'peak RSS MiB':>14}{'seconds':>9}")
+    for r in rows:
+        print(f"{r['binary']:<12}{r['bag_gib']:>9.2f}{r['joint_states']:>14,}"
+              f"{r['peak_rss_mib']:>14.1f}{r['seconds']:>9.1f}")
+    (work / "recording_rss.json").write_text(json.dumps(rows, indent=1) + "\n")
+
+
+if __name__ == "__main__":
+    main()

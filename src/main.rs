@@ -81,6 +81,9 @@ enum Cmd {
     VlmTokenizer(mix_cmd::VlmTokenizerArgs),
     /// Build template embodied VQA (vqa shards) from an action-chunk dataset.
     MakeEmbodiedVqa(mix_cmd::EmbodiedArgs),
+    /// Multiple-choice embodied reasoning questions from an action-chunk
+    /// dataset's annotations: training vqa shards and held-out ERIQ files.
+    MakeEriq(mix_cmd::EriqArgs),
     /// Score a model's answers on reasoning benchmarks (`eval eriq`).
     /// SQL over a shard dataset, scanned lazily (polars): counts per
     /// embodiment / task / episode, episode lengths, code usage.
@@ -412,6 +415,7 @@ fn main() -> ExitCode {
         Cmd::Pack(a) => mix_cmd::cmd_pack(a),
         Cmd::VlmTokenizer(a) => mix_cmd::cmd_vlm_tokenizer(a),
         Cmd::MakeEmbodiedVqa(a) => mix_cmd::cmd_make_embodied_vqa(a),
+        Cmd::MakeEriq(a) => mix_cmd::cmd_make_eriq(a),
         Cmd::Eval { cmd } => eval_cmd::cmd_eval(cmd),
         Cmd::Query(a) => query_cmd::cmd_query(a),
         Cmd::Bag { cmd } => bag_cmd::run(cmd),

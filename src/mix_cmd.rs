@@ -83,6 +83,63 @@ pub struct EmbodiedArgs {
     video_root: Option<PathBuf>,
 }
 
+#[derive(Args)]
+pub struct EriqArgs {
+    /// Action-chunk dataset whose sub-task segments, tasks and frames are used.
+    #[arg(long)]
+    chunks: PathBuf,
+    /// Output folder: train/ (vqa dataset), eriq/ (ERIQ JSON), report.json.
+    #[arg(long)]
+    out: PathBuf,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Questions per episode and generator.
+    #[arg(long, default_value_t = 2)]
+    per_episode: u64,
+    /// Share of episodes held out for the ERIQ files (split by episode hash).
+    #[arg(long, default_value_t = 0.2)]
+    eval_fraction: f64,
+    /// Frames shown for questions about a span of the episode.
+    #[arg(long, default_value_t = 4)]
+    frames: usize,
+    /// Camera whose frames are shown (default: each chunk's first).
+    #[arg(long)]
+    camera: Option<String>,
+}
+
+pub fn cmd_make_eriq(a: &EriqArgs) -> Result<ExitCode> {
+    let r = ingest::make_reasoning(
+        &a.chunks,
+        &a.out,
+        &ingest::ReasoningOptions {
+            seed: a.seed,
+            per_episode: a.per_episode,
+            eval_fraction: a.eval_fraction,
+            frames: a.frames,
+            camera: a.camera.clone(),
+            ..Default::default()
+        },
+    )?;
+    println!(
+        "{} episodes ({} held out): {} training records, {} evaluation questions",
+        r.episodes,
+        r.eval_episodes.len(),
+        r.train_records,
+        r.eval_records
+    );
+    for (s, c) in &r.by_subtask {
+        let answers: Vec<String> = c.answers.iter().map(|(k, v)| format!("{k} {v}")).collect();
+        println!(
+            "  {s:<26} train {:>5}  eval {:>4}  answers {}",
+            c.train,
+            c.eval,
+            answers.join(" / ")
+        );
+    }
+    println!("  report: {}", a.out.join("report.json").display());
+    Ok(ExitCode::SUCCESS)
+}
+
 fn open(config: &std::path::Path, stage: u32) -> Result<(mixer::MixConfig, mixer::Mixer)> {
     let cfg = mixer::MixConfig::load(config)?;
     let m = mixer::Mixer::open(&cfg, stage)?;

@@ -971,3 +971,100 @@ agibot.tasks = [12345]
         &["sources.a.agibot.tasks", "task 12345"],
     );
 }
+
+/// `pipeline eval eriq --json` of the generated benchmark with predictions
+/// `(id, answer)`; returns (correct, total) overall.
+fn score_eriq(dir: &Path, bench: &Path, preds: &[(String, String)], name: &str) -> (u64, u64) {
+    let arr: Vec<serde_json::Value> = preds
+        .iter()
+        .map(|(id, p)| serde_json::json!({"id": id, "prediction": p}))
+        .collect();
+    let p = dir.join(name);
+    std::fs::write(&p, serde_json::to_vec(&arr).unwrap()).unwrap();
+    let json = dir.join(format!("{name}.score.json"));
+    let o = run(&[
+        "eval",
+        "eriq",
+        "--benchmark",
+        bench.to_str().unwrap(),
+        "--predictions",
+        p.to_str().unwrap(),
+        "--json",
+        json.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", text(&o));
+    let s: serde_json::Value = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
+    let o = &s["overall"];
+    (o["correct"].as_u64().unwrap(), o["total"].as_u64().unwrap())
+}
+
+#[test]
+fn agibot_segments_become_multiple_choice_questions_true_to_the_annotations() {
+    let t = tempfile::tempdir().unwrap();
+    let cfg = config_from(t.path(), "agibot-fixture.toml", &[]);
+    let chunks = t.path().join("chunks");
+    let o = ingest(&cfg, &chunks, &[]);
+    assert!(o.status.success(), "{}", text(&o));
+    let out = t.path().join("mc");
+    let o = run(&[
+        "make-eriq",
+        "--chunks",
+        chunks.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--camera",
+        "head_color",
+    ]);
+    assert!(o.status.success(), "{}", text(&o));
+    let c = std::process::Command::new(python())
+        .arg(repo().join("tests/python/check_eriq_gen.py"))
+        .args([&chunks, &out])
+        .arg("head_color")
+        .output()
+        .unwrap();
+    assert!(c.status.success(), "{}", text(&c));
+    println!("{}", String::from_utf8_lossy(&c.stdout).trim());
+    // Scored by `pipeline eval eriq` through the mixture file: the truth
+    // scores every question, a constant letter its share, "Yes" its half.
+    let bench = out.join("eriq/subtasks.yaml");
+    let mut truth = Vec::new();
+    for f in std::fs::read_dir(out.join("eriq")).unwrap() {
+        let f = f.unwrap().path();
+        if f.extension().is_some_and(|e| e == "json") {
+            let v: serde_json::Value = serde_json::from_slice(&std::fs::read(&f).unwrap()).unwrap();
+            for q in v.as_array().unwrap() {
+                truth.push((
+                    q["id"].as_str().unwrap().to_string(),
+                    q["gt_answer"].as_str().unwrap().to_string(),
+                ));
+            }
+        }
+    }
+    let n = truth.len() as u64;
+    assert!(n >= 8, "{n} questions held out");
+    assert_eq!(score_eriq(t.path(), &bench, &truth, "oracle.json"), (n, n));
+    for answer in ["A", "Yes"] {
+        let share = truth.iter().filter(|(_, a)| a == answer).count() as u64;
+        let constant: Vec<_> = truth
+            .iter()
+            .map(|(id, _)| (id.clone(), answer.into()))
+            .collect();
+        assert_eq!(
+            score_eriq(t.path(), &bench, &constant, "constant.json"),
+            (share, n),
+            "{answer}"
+        );
+    }
+    // An unknown camera is a config error naming the cameras there are.
+    let o = run(&[
+        "make-eriq",
+        "--chunks",
+        chunks.to_str().unwrap(),
+        "--out",
+        t.path().join("bad").to_str().unwrap(),
+        "--camera",
+        "nose",
+    ]);
+    assert!(!o.status.success());
+    assert!(text(&o).contains("head_color"), "{}", text(&o));
+}

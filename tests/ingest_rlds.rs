@@ -215,6 +215,36 @@ fn actions_and_state_match_an_independent_tfrecord_reader() {
     println!("{}", s.trim());
 }
 
+#[test]
+fn bridge_instructions_become_task_level_multiple_choice_questions() {
+    // No sub-task annotations: action understanding asks for the task among
+    // the other episodes' instructions; progress and success at task level.
+    let t = tempfile::tempdir().unwrap();
+    let out = t.path().join("bridge");
+    let o = ingest(&repo().join("configs/rlds-bridge.toml"), &out, &[]);
+    assert_eq!(o.status.code(), Some(0), "{}", text(&o));
+    let mc = t.path().join("mc");
+    let o = run(&[
+        "make-eriq",
+        "--chunks",
+        out.to_str().unwrap(),
+        "--out",
+        mc.to_str().unwrap(),
+        "--seed",
+        "3",
+    ]);
+    assert!(o.status.success(), "{}", text(&o));
+    let c = std::process::Command::new(python())
+        .arg(repo().join("tests/python/check_eriq_gen.py"))
+        .args([&out, &mc])
+        .output()
+        .unwrap();
+    assert!(c.status.success(), "{}", text(&c));
+    let s = String::from_utf8_lossy(&c.stdout);
+    assert!(s.contains("QA_ACTION_UNDERSTANDING/4"), "{s}");
+    println!("{}", s.trim());
+}
+
 /// A config over `root` with one episode per unit; `extra` goes into the
 /// source table.
 fn unit_config(dir: &Path, root: &Path, extra: &str) -> PathBuf {

@@ -42,6 +42,7 @@ pub use sources::{
 };
 pub use stages::embodied::{make_embodied_vqa, EmbodiedOptions, EmbodiedReport};
 pub use stages::ingest::{compute_stats, ingest, IngestOutcome, IngestPlan};
+pub use stages::reasoning::{make_reasoning, ReasoningOptions, ReasoningReport};
 pub use stages::vqa::{
     ingest_vqa, OnBadRecord, VqaCategory, VqaConfig, VqaFileConfig, VqaFormat, VqaJob,
     MAX_BAD_RECORDS,

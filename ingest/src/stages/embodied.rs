@@ -60,18 +60,27 @@ impl Default for EmbodiedOptions {
     }
 }
 
-struct ChunkInfo {
-    start_frame: i64,
-    instruction: String,
-    subtask: Option<String>,
-    frames: Vec<(String, i64)>,
+pub(crate) struct ChunkInfo {
+    pub start_frame: i64,
+    pub instruction: String,
+    pub subtask: Option<String>,
+    /// Per camera: (video path, frame index).
+    pub frames: Vec<(String, i64)>,
+    /// Camera names, parallel to `frames`.
+    pub cameras: Vec<String>,
 }
 
-struct Rec {
-    id: String,
-    file: String,
-    conversation: Vec<(&'static str, String)>,
-    images: Vec<String>,
+pub(crate) struct Rec {
+    pub id: String,
+    pub file: String,
+    pub conversation: Vec<(&'static str, String)>,
+    pub images: Vec<String>,
+}
+
+/// What wrote a dataset: `attrs.generator` and the provenance config.
+pub(crate) struct Generator {
+    pub name: &'static str,
+    pub config: serde_json::Value,
 }
 
 /// Summary of a generated dataset.
@@ -83,7 +92,9 @@ pub struct EmbodiedReport {
 }
 
 /// The chunks of `dir` grouped by episode, in row order within an episode.
-fn read_chunks(dir: &Path) -> Result<BTreeMap<(String, i64), Vec<ChunkInfo>>, IngestError> {
+pub(crate) fn read_chunks(
+    dir: &Path,
+) -> Result<BTreeMap<(String, i64), Vec<ChunkInfo>>, IngestError> {
     let ds = ChunkAttrs::open(dir)?;
     if ds.shards.is_empty() {
         return Err(IngestError::meta(dir, "dataset has no chunks"));
@@ -108,6 +119,7 @@ fn read_chunks(dir: &Path) -> Result<BTreeMap<(String, i64), Vec<ChunkInfo>>, In
                         .row(i)
                         .map(|v| (v.path.to_string(), v.frame_index))
                         .collect(),
+                    cameras: c.video.row(i).map(|v| v.camera.to_string()).collect(),
                 });
         }
     }
@@ -227,6 +239,10 @@ pub fn make_embodied_vqa(
             }
         }
     }
+    let generator = Generator {
+        name: GENERATOR,
+        config: json!({"per_episode": opts.per_episode}),
+    };
     write_records(
         chunks,
         out,
@@ -234,6 +250,7 @@ pub fn make_embodied_vqa(
         &records,
         episodes.len() as u64,
         &by_template,
+        &generator,
     )?;
     Ok(EmbodiedReport {
         episodes: episodes.len() as u64,
@@ -322,13 +339,14 @@ fn write_shards(
     Ok(w.finish()?)
 }
 
-fn write_records(
+pub(crate) fn write_records(
     chunks: &Path,
     out: &Path,
     opts: &EmbodiedOptions,
     records: &[Rec],
     episodes: u64,
     by_template: &BTreeMap<String, u64>,
+    generator: &Generator,
 ) -> Result<(), IngestError> {
     let manifest_path = out.join(shards::MANIFEST_FILE);
     if manifest_path.exists() {
@@ -352,21 +370,23 @@ fn write_records(
     let mut m = Manifest::new(RecordKind::Vqa, shards::schema_fingerprint(&vqa_schema()));
     m.push_shards(written);
     let (mb, mx) = shards::fsio::file_xxh3(&chunks.join(shards::MANIFEST_FILE))?;
-    let config = json!({
-        "generator": GENERATOR,
+    let mut config = json!({
+        "generator": generator.name,
         "seed": opts.seed,
-        "per_episode": opts.per_episode,
         "source": opts.source_tag,
         "chunks_manifest_xxh3": mx,
         "video_root": opts.video_root.as_ref().map(|p| p.display().to_string()),
     });
+    if let (Some(c), Some(extra)) = (config.as_object_mut(), generator.config.as_object()) {
+        c.extend(extra.clone());
+    }
     VqaAttrs {
         records: records.len() as u64,
         skipped: 0,
         sources: json!([{"source": opts.source_tag, "files": episodes, "records": records.len(), "skipped": 0}]),
         bad_records: None,
         failed_units: None,
-        generator: Some(GENERATOR.into()),
+        generator: Some(generator.name.into()),
         episodes: Some(episodes),
         templates: Some(by_template.clone()),
         seed: Some(opts.seed),

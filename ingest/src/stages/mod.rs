@@ -4,4 +4,5 @@
 
 pub mod embodied;
 pub mod ingest;
+pub mod reasoning;
 pub mod vqa;

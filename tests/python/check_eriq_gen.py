@@ -65,7 +65,8 @@ def frame_ref(row, camera):
 def check_question(q, rows, texts, camera):
     sub = q["id"].split(":")[0]
     at = [next(i for i, r in enumerate(rows) if r["start_frame"] == f) for f in q["source"]["start_frames"]]
-    assert q["image"] == [frame_ref(rows[i], camera) for i in at], q["id"]
+    cams = q["source"].get("cameras", [camera] * len(at))
+    assert q["image"] == [frame_ref(rows[i], c) for i, c in zip(at, cams)], q["id"]
     n_img, opts = parse(q["conversations"][0]["value"])
     assert n_img == len(q["image"]), q["id"]
     assert q["conversations"][1]["value"] == q["gt_answer"], q["id"]
@@ -98,6 +99,15 @@ def check_question(q, rows, texts, camera):
             assert at[-1] == span[2] - 1, q["id"]
         else:
             assert at[-1] <= span[1] + (span[2] - span[1]) // 2 - 1, q["id"]
+    elif sub == "QA_DUALVIEW_MATCHING":
+        # A main-camera frame, then other-camera frames at distinct moments:
+        # the correct one is the same moment.
+        assert camera is None or cams[0] == camera, q["id"]
+        assert len(set(cams[1:])) == 1 and cams[1] != cams[0], q["id"]
+        assert len(set(at[1:])) == len(at) - 1 and 2 <= len(opts) == len(at) - 1, q["id"]
+        assert opts == [f"the {n} image" for n in ["2nd", "3rd", "4th", "5th"][: len(opts)]], q["id"]
+        assert at[1 + LETTERS.index(q["gt_answer"])] == at[0], q["id"]
+        assert all(abs(a - at[0]) >= len(rows) // 8 for a in at[1:] if a != at[0]), q["id"]
     else:
         raise AssertionError(f"unknown sub-task {sub}")
     return sub, len(opts)

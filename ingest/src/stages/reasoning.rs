@@ -20,6 +20,9 @@
 //!   The quarter asked about is balanced, so its letter is too.
 //! - `QA_SUCCESS_DETECTION`: frames up to the segment's end (Yes) or to a
 //!   step in its first half (No), one of each per segment asked about.
+//! - `QA_DUALVIEW_MATCHING` (episodes with a second camera): a frame of the
+//!   main camera, then four of another camera at moments at least an
+//!   eighth of the episode apart: which one is the same moment?
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::Path;
@@ -129,16 +132,18 @@ impl Episode<'_> {
     /// The chosen camera's frame of each chunk position.
     fn images(&self, at: &[usize]) -> Vec<String> {
         at.iter()
-            .filter_map(|&i| {
-                let c = &self.chunks[i];
-                let k = match self.camera {
-                    Some(name) => c.cameras.iter().position(|n| n == name)?,
-                    None => 0,
-                };
-                c.frames.get(k)
-            })
-            .map(|(p, f)| format!("{p}#frame={f}"))
+            .filter_map(|&i| self.frame(i, self.camera))
             .collect()
+    }
+
+    /// Chunk `i`'s frame of `camera` (default the first) as an image path.
+    fn frame(&self, i: usize, camera: Option<&str>) -> Option<String> {
+        let c = &self.chunks[i];
+        let k = match camera {
+            Some(name) => c.cameras.iter().position(|n| n == name)?,
+            None => 0,
+        };
+        c.frames.get(k).map(|(p, f)| format!("{p}#frame={f}"))
     }
 }
 
@@ -177,7 +182,18 @@ struct Draft {
     answer: Answer,
     /// Chunk positions whose frames are shown.
     at: Vec<usize>,
+    /// Image options: another camera and the chunk positions of its frames
+    /// offered (the correct one first), shown after `at`'s frames.
+    views: Option<(String, Vec<usize>)>,
 }
+
+/// Option labels of image options (the first image is the reference).
+const IMAGE_LABELS: [&str; 4] = [
+    "the 2nd image",
+    "the 3rd image",
+    "the 4th image",
+    "the 5th image",
+];
 
 /// The generator's state across episodes: seeded picks and the letter
 /// counters that keep each sub-task's correct letters balanced.
@@ -266,6 +282,7 @@ impl<'a> Gen<'a> {
                 options: std::iter::once(text.to_string()).chain(d).collect(),
                 answer: Answer::Placed,
                 at: Episode::spread(a, b, n),
+                views: None,
             });
         }
     }
@@ -294,6 +311,7 @@ impl<'a> Gen<'a> {
                 options: std::iter::once(next.text.to_string()).chain(d).collect(),
                 answer: Answer::Placed,
                 at: Episode::spread(cur.start, cur.end - 1, self.opts.frames),
+                views: None,
             });
         }
     }
@@ -320,6 +338,7 @@ impl<'a> Gen<'a> {
                 options: QUARTERS.iter().map(|s| s.to_string()).collect(),
                 answer: Answer::Fixed(q),
                 at: vec![i],
+                views: None,
             });
         }
     }
@@ -349,8 +368,60 @@ impl<'a> Gen<'a> {
                     options: Vec::new(),
                     answer: Answer::YesNo(yes),
                     at: Episode::spread(a, to, self.opts.frames),
+                    views: None,
                 });
             }
+        }
+    }
+}
+
+impl<'a> Gen<'a> {
+    fn dual_view(&self, ep: &Episode<'a>, out: &mut Vec<Draft>) {
+        let n = ep.chunks.len();
+        let first = &ep.chunks[0];
+        let main = match ep.camera {
+            Some(name) => first.cameras.iter().position(|c| c == name),
+            None => Some(0),
+        };
+        // Another camera whose frames are different images (RLDS cameras
+        // share one reference string and cannot be told apart by it).
+        let other = main.and_then(|m| {
+            (0..first.cameras.len()).find(|&k| k != m && first.frames[k] != first.frames[m])
+        });
+        let (Some(main), Some(other), true) = (main, other, n >= 16) else {
+            return;
+        };
+        let gap = n / 8;
+        for k in 0..self.opts.per_episode {
+            let s = self.pick("QA_DUALVIEW_MATCHING", ep, k, n as u64);
+            // Distractor moments at least n/8 steps from it and each other.
+            let far: Vec<usize> = (0..8)
+                .map(|j| j * gap + gap / 2)
+                .filter(|&i| i.abs_diff(s) >= gap)
+                .collect();
+            let key = epoch_key(self.opts.seed, &format!("{}/dv/{k}", ep.key()), 0);
+            let order = FeistelPermutation::new(far.len() as u64, key);
+            let mut picked = vec![s];
+            for j in 0..far.len() as u64 {
+                let i = far[order.apply(j) as usize];
+                if picked.len() < 4 && picked.iter().all(|&p| p.abs_diff(i) >= gap) {
+                    picked.push(i);
+                }
+            }
+            if picked.len() < 2 {
+                continue;
+            }
+            let (a, b) = (&first.cameras[main], &first.cameras[other]);
+            out.push(Draft {
+                subtask: "QA_DUALVIEW_MATCHING",
+                question: format!(
+                    "The first image is from the {a} camera. Which of the other images, from the {b} camera, was taken at the same moment?"
+                ),
+                options: Vec::new(),
+                answer: Answer::Placed,
+                at: vec![s],
+                views: Some((b.clone(), picked)),
+            });
         }
     }
 }
@@ -362,34 +433,57 @@ struct Question {
     answer: String,
     images: Vec<String>,
     start_frames: Vec<i64>,
+    /// Cameras of the frames shown, where they are not all the same one.
+    cameras: Vec<String>,
     /// Multiple choice with the correct option strictly the longest.
     longest: Option<bool>,
 }
 
 impl Gen<'_> {
     fn finish(&mut self, ep: &Episode, d: Draft) -> Question {
-        let images = ep.images(&d.at);
-        let tags = "<image>\n".repeat(images.len());
-        let (options, correct) = match d.answer {
-            Answer::YesNo(yes) => {
+        let mut at = d.at;
+        let mut images = ep.images(&at);
+        let mut cameras = Vec::new();
+        let (options, correct) = match (d.answer, d.views) {
+            (Answer::YesNo(yes), _) => {
+                let tags = "<image>\n".repeat(images.len());
                 return Question {
                     subtask: d.subtask,
                     prompt: format!("{tags}{}", d.question),
                     answer: if yes { "Yes" } else { "No" }.into(),
                     images,
-                    start_frames: d.at.iter().map(|&i| ep.chunks[i].start_frame).collect(),
+                    start_frames: at.iter().map(|&i| ep.chunks[i].start_frame).collect(),
+                    cameras,
                     longest: None,
-                }
+                };
             }
-            Answer::Fixed(i) => (d.options, i),
-            Answer::Placed => {
+            (Answer::Placed, Some((camera, mut views))) => {
+                let pos = self.place(d.subtask, views.len());
+                let right = views.remove(0);
+                views.insert(pos, right);
+                let main = ep.chunks[at[0]].cameras.iter();
+                let main = ep
+                    .camera
+                    .map(str::to_string)
+                    .or_else(|| main.cloned().next());
+                cameras = std::iter::once(main.unwrap_or_default())
+                    .chain(views.iter().map(|_| camera.clone()))
+                    .collect();
+                images.extend(views.iter().filter_map(|&i| ep.frame(i, Some(&camera))));
+                at.extend(views.iter().copied());
+                let labels = IMAGE_LABELS[..cameras.len() - 1].iter();
+                (labels.map(|s| s.to_string()).collect(), pos)
+            }
+            (Answer::Fixed(i), _) => (d.options, i),
+            (Answer::Placed, None) => {
                 let mut o = d.options;
-                let at = self.place(d.subtask, o.len());
+                let pos = self.place(d.subtask, o.len());
                 let right = o.remove(0);
-                o.insert(at, right);
-                (o, at)
+                o.insert(pos, right);
+                (o, pos)
             }
         };
+        let tags = "<image>\n".repeat(images.len());
         let listed: String = options
             .iter()
             .zip(LETTERS)
@@ -405,7 +499,8 @@ impl Gen<'_> {
             prompt: format!("{tags}{}\n{listed}{ANSWER_LETTER}", d.question),
             answer: LETTERS[correct].into(),
             images,
-            start_frames: d.at.iter().map(|&i| ep.chunks[i].start_frame).collect(),
+            start_frames: at.iter().map(|&i| ep.chunks[i].start_frame).collect(),
+            cameras,
             longest: Some(longest),
         }
     }
@@ -493,6 +588,7 @@ pub fn make_reasoning(
         gen.subtask_planning(ep, &mut drafts);
         gen.task_progress(ep, &mut drafts);
         gen.success_detection(ep, &mut drafts);
+        gen.dual_view(ep, &mut drafts);
         let is_eval = held_out.contains(&e);
         for d in drafts {
             let q = gen.finish(ep, d);
@@ -563,8 +659,17 @@ fn eriq_record(ep: &Episode, q: &Question, n: usize) -> Value {
             {"from": "gpt", "value": q.answer},
         ],
         "gt_answer": q.answer,
-        "source": {"dataset": ep.dataset, "episode_index": ep.index, "start_frames": q.start_frames},
+        "source": source(ep, q),
     })
+}
+
+fn source(ep: &Episode, q: &Question) -> Value {
+    let mut s =
+        json!({"dataset": ep.dataset, "episode_index": ep.index, "start_frames": q.start_frames});
+    if !q.cameras.is_empty() {
+        s["cameras"] = json!(q.cameras);
+    }
+    s
 }
 
 fn train_record(ep: &Episode, q: &Question, n: usize) -> Rec {

@@ -465,7 +465,7 @@ impl Gen<'_> {
                 let main = ep
                     .camera
                     .map(str::to_string)
-                    .or_else(|| main.cloned().next());
+                    .or_else(|| main.next().cloned());
                 cameras = std::iter::once(main.unwrap_or_default())
                     .chain(views.iter().map(|_| camera.clone()))
                     .collect();

@@ -461,11 +461,8 @@ impl Gen<'_> {
                 let pos = self.place(d.subtask, views.len());
                 let right = views.remove(0);
                 views.insert(pos, right);
-                let main = ep.chunks[at[0]].cameras.iter();
-                let main = ep
-                    .camera
-                    .map(str::to_string)
-                    .or_else(|| main.next().cloned());
+                let first = ep.chunks[at[0]].cameras.first().cloned();
+                let main = ep.camera.map(str::to_string).or(first);
                 cameras = std::iter::once(main.unwrap_or_default())
                     .chain(views.iter().map(|_| camera.clone()))
                     .collect();

@@ -6,8 +6,8 @@ sensor_msgs/JointState at 500 Hz (7 arm joints) and a 30 Hz
 sensor_msgs/CompressedImage camera topic whose payloads make up the size
 (200 KiB frames, the size of a 720p JPEG). `pipeline ingest` maps the
 joint positions onto the unified slots at 50 Hz and writes 30-step chunk
-shards; its peak RSS comes from os.wait4 on the child (its own getrusage,
-the page cache is not part of it). Every binary given on the command line
+shards; its peak RSS comes from os.wait4 on the child (rss_bench.measured: its own
+getrusage; the page cache is not part of it). Every binary given on the command line
 runs on the same bag, side by side, then the bag is deleted.
 
 Usage: recording_rss.py WORK_DIR SIZES_GB BIN [BIN ...]
@@ -26,6 +26,9 @@ from pathlib import Path
 import numpy as np
 from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.typesys import Stores, get_typestore
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from rss_bench import measured  # noqa: E402  (peak RSS from wait4 on the child)
 
 T0_NS = 1_700_000_000 * 1_000_000_000
 JOINT_HZ, CAMERA_HZ = 500, 30
@@ -93,19 +96,6 @@ horizon = {H}
     return cfg
 
 
-def measured(args):
-    """Run args; (peak RSS MiB, seconds, exit code), from wait4 on the child."""
-    t0 = time.time()
-    pid = os.fork()
-    if pid == 0:
-        os.environ["RUST_LOG"] = "warn"
-        devnull = os.open(os.devnull, os.O_WRONLY)
-        os.dup2(devnull, 1)
-        os.execv(args[0], args)
-    _, status, usage = os.wait4(pid, 0)
-    return usage.ru_maxrss / 1024, time.time() - t0, os.waitstatus_to_exitcode(status)
-
-
 def main():
     work, sizes, bins = Path(sys.argv[1]), sys.argv[2], sys.argv[3:]
     work.mkdir(parents=True, exist_ok=True)
@@ -123,14 +113,12 @@ def main():
         for name, path in labelled:
             out = work / "out"
             shutil.rmtree(out, ignore_errors=True)
-            rss, secs, code = measured([path, "ingest", "--config", str(cfg), "--out", str(out),
-                                        "--no-progress"])
-            chunks = json.loads((out / "manifest.json").read_text())["total_rows"] if code == 0 else None
+            rss, secs = measured([path, "ingest", "--config", str(cfg), "--out", str(out),
+                                  "--no-progress"])
+            chunks = json.loads((out / "manifest.json").read_text())["total_rows"]
             rows.append({"binary": name, "bag_gib": round(size / 2**30, 3), "joint_states": n_joint,
-                         "peak_rss_mib": round(rss, 1), "seconds": round(secs, 2), "exit": code,
-                         "chunks": chunks})
-            print(f"  {name:<12} peak RSS {rss:8.1f} MiB  {secs:7.1f} s  exit {code}  chunks {chunks}",
-                  flush=True)
+                         "peak_rss_mib": round(rss, 1), "seconds": round(secs, 2), "chunks": chunks})
+            print(f"  {name:<12} peak RSS {rss:8.1f} MiB  {secs:7.1f} s  chunks {chunks}", flush=True)
         shutil.rmtree(bag)
         shutil.rmtree(work / "out", ignore_errors=True)
     print(f"\n{'binary':<12}{'bag GiB':>9}{'joint states':>14}{'peak RSS MiB':>14}{'seconds':>9}")

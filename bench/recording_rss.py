@@ -97,7 +97,7 @@ horizon = {H}
 
 
 def main():
-    work, sizes, bins = Path(sys.argv[1]), sys.argv[2], sys.argv[3:]
+    work, sizes, bins = Path(sys.argv[1]).resolve(), sys.argv[2], sys.argv[3:]
     work.mkdir(parents=True, exist_ok=True)
     labelled = [b.split("=", 1) if "=" in b else (Path(b).name, b) for b in bins]
     rows = []

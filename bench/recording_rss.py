@@ -1,7 +1,9 @@
 """Peak memory of recording ingest against recording size (run by
 bench/recording_rss.sh).
 
-For each size, one ROS 2 bag (MCAP storage) written by rosbags' own writer:
+For each size, one recording written by rosbags' own writers (a ROS 2 bag
+with MCAP storage; `GB:sqlite3` a ROS 2 bag with SQLite storage, `GB:ros1` a
+ROS 1 bag):
 sensor_msgs/JointState at 500 Hz (7 arm joints) and a 30 Hz
 sensor_msgs/CompressedImage camera topic whose payloads make up the size
 (200 KiB frames, the size of a 720p JPEG). `pipeline ingest` maps the
@@ -11,7 +13,7 @@ getrusage; the page cache is not part of it). Every binary given on the command 
 runs on the same bag, side by side, then the bag is deleted.
 
 Usage: recording_rss.py WORK_DIR SIZES_GB BIN [BIN ...]
-  SIZES_GB  comma-separated, e.g. 1,4,10
+  SIZES_GB  comma-separated, e.g. 1,4,10 or 1:ros1,1:sqlite3
   BIN       a pipeline binary, or NAME=PATH to label it
 Prints a table and writes WORK_DIR/recording_rss.json.
 """
@@ -24,6 +26,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from rosbags.rosbag1 import Writer as Writer1
 from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.typesys import Stores, get_typestore
 
@@ -37,20 +40,36 @@ JOINTS = [f"panda_joint{i}" for i in range(1, 8)]
 FPS, H = 50.0, 30
 
 
-def write_bag(path: Path, size_bytes: int) -> int:
-    """A bag of about size_bytes; returns the joint-state message count."""
+def open_writer(path: Path, container: str):
+    """(writer, typestore, serialize, recording path) for a container."""
+    if container == "ros1":
+        ts = get_typestore(Stores.ROS1_NOETIC)
+        bag = path.with_suffix(".bag")
+        return Writer1(bag), ts, ts.serialize_ros1, bag
     ts = get_typestore(Stores.ROS2_HUMBLE)
+    plugin = {"mcap": StoragePlugin.MCAP, "sqlite3": StoragePlugin.SQLITE3}[container]
+    version = 9 if container == "mcap" else 8
+    return Writer(path, version=version, storage_plugin=plugin), ts, ts.serialize_cdr, path
+
+
+def write_bag(path: Path, size_bytes: int, container: str):
+    """A recording of about size_bytes: (its path, joint-state message count)."""
+    writer, ts, serialize, bag = open_writer(path, container)
     js_t, img_t = "sensor_msgs/msg/JointState", "sensor_msgs/msg/CompressedImage"
     JointState, Image = ts.types[js_t], ts.types[img_t]
     Header, Time = ts.types["std_msgs/msg/Header"], ts.types["builtin_interfaces/msg/Time"]
+
+    def header(t_ns, frame, seq):
+        stamp = Time(sec=t_ns // 10**9, nanosec=t_ns % 10**9)
+        if container == "ros1":
+            return Header(seq=seq, stamp=stamp, frame_id=frame)
+        return Header(stamp=stamp, frame_id=frame)
+
     per_second = CAMERA_HZ * (FRAME_BYTES + 100) + JOINT_HZ * 260
-    seconds = size_bytes / per_second
-    n_joint = int(seconds * JOINT_HZ)
+    n_joint = int(size_bytes / per_second * JOINT_HZ)
     rng = np.random.default_rng(0)
     frames = [rng.integers(0, 256, FRAME_BYTES, dtype=np.uint8) for _ in range(8)]
-    names = JOINTS
     w = 2 * np.pi * np.array([0.20, 0.25, 0.15, 0.30, 0.35, 0.22, 0.40])
-    writer = Writer(path, version=9, storage_plugin=StoragePlugin.MCAP)
     with writer:
         js = writer.add_connection("/franka/joint_states", js_t, typestore=ts)
         cam = writer.add_connection("/camera/color/image_raw/compressed", img_t, typestore=ts)
@@ -60,17 +79,15 @@ def write_bag(path: Path, size_bytes: int) -> int:
             # Camera frames due before this joint sample, in log-time order.
             while T0_NS + k_cam * 1_000_000_000 // CAMERA_HZ <= t_ns:
                 c_ns = T0_NS + k_cam * 1_000_000_000 // CAMERA_HZ
-                hdr = Header(stamp=Time(sec=c_ns // 10**9, nanosec=c_ns % 10**9), frame_id="camera")
-                msg = Image(header=hdr, format="jpeg", data=frames[k_cam % len(frames)])
-                writer.write(cam, c_ns, ts.serialize_cdr(msg, img_t))
+                msg = Image(header=header(c_ns, "camera", k_cam), format="jpeg",
+                            data=frames[k_cam % len(frames)])
+                writer.write(cam, c_ns, serialize(msg, img_t))
                 k_cam += 1
             t = k / JOINT_HZ
-            pos = 0.3 * np.sin(w * t)
-            hdr = Header(stamp=Time(sec=t_ns // 10**9, nanosec=t_ns % 10**9), frame_id="")
-            msg = JointState(header=hdr, name=names, position=pos, velocity=0.3 * w * np.cos(w * t),
-                             effort=np.zeros(7))
-            writer.write(js, t_ns, ts.serialize_cdr(msg, js_t))
-    return n_joint
+            msg = JointState(header=header(t_ns, "", k), name=JOINTS, position=0.3 * np.sin(w * t),
+                             velocity=0.3 * w * np.cos(w * t), effort=np.zeros(7))
+            writer.write(js, t_ns, serialize(msg, js_t))
+    return bag, n_joint
 
 
 def config(bag: Path, tmp: Path) -> Path:
@@ -101,14 +118,14 @@ def main():
     work.mkdir(parents=True, exist_ok=True)
     labelled = [b.split("=", 1) if "=" in b else (Path(b).name, b) for b in bins]
     rows = []
-    for gb in [float(s) for s in sizes.split(",")]:
-        bag = work / f"rec_{gb:g}gb"
-        shutil.rmtree(bag, ignore_errors=True)
+    for spec in sizes.split(","):
+        gb, container = (spec.split(":") + ["mcap"])[:2]
         t = time.time()
-        n_joint = write_bag(bag, int(gb * 2**30))
-        size = sum(f.stat().st_size for f in bag.iterdir())
-        print(f"{size / 2**30:.2f} GiB bag ({n_joint} joint states) written in {time.time() - t:.0f} s",
-              flush=True)
+        bag, n_joint = write_bag(work / f"rec_{gb}gb_{container}", int(float(gb) * 2**30), container)
+        files = [bag] if bag.is_file() else list(bag.iterdir())
+        size = sum(f.stat().st_size for f in files)
+        print(f"{size / 2**30:.2f} GiB {container} recording ({n_joint} joint states) written in "
+              f"{time.time() - t:.0f} s", flush=True)
         cfg = config(bag, work)
         for name, path in labelled:
             out = work / "out"
@@ -116,14 +133,19 @@ def main():
             rss, secs = measured([path, "ingest", "--config", str(cfg), "--out", str(out),
                                   "--no-progress"])
             chunks = json.loads((out / "manifest.json").read_text())["total_rows"]
-            rows.append({"binary": name, "bag_gib": round(size / 2**30, 3), "joint_states": n_joint,
-                         "peak_rss_mib": round(rss, 1), "seconds": round(secs, 2), "chunks": chunks})
+            rows.append({"binary": name, "container": container, "bag_gib": round(size / 2**30, 3),
+                         "joint_states": n_joint, "peak_rss_mib": round(rss, 1),
+                         "seconds": round(secs, 2), "chunks": chunks})
             print(f"  {name:<12} peak RSS {rss:8.1f} MiB  {secs:7.1f} s  chunks {chunks}", flush=True)
-        shutil.rmtree(bag)
+        if bag.is_file():
+            bag.unlink()
+        else:
+            shutil.rmtree(bag)
         shutil.rmtree(work / "out", ignore_errors=True)
-    print(f"\n{'binary':<12}{'bag GiB':>9}{'joint states':>14}{'peak RSS MiB':>14}{'seconds':>9}")
+    print(f"\n{'binary':<12}{'container':<10}{'GiB':>7}{'joint states':>14}{'peak RSS MiB':>14}"
+          f"{'seconds':>9}")
     for r in rows:
-        print(f"{r['binary']:<12}{r['bag_gib']:>9.2f}{r['joint_states']:>14,}"
+        print(f"{r['binary']:<12}{r['container']:<10}{r['bag_gib']:>7.2f}{r['joint_states']:>14,}"
               f"{r['peak_rss_mib']:>14.1f}{r['seconds']:>9.1f}")
     (work / "recording_rss.json").write_text(json.dumps(rows, indent=1) + "\n")
 

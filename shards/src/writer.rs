@@ -532,7 +532,12 @@ mod tests {
         ];
         for (what, limits) in cases {
             let want = reference(&limits);
-            assert_eq!(want.len() == 1, what == "one shard", "{what}: {} files", want.len());
+            assert_eq!(
+                want.len() == 1,
+                what == "one shard",
+                "{what}: {} files",
+                want.len()
+            );
             for threads in [1, 3] {
                 let got = written(&limits, threads);
                 assert_eq!(

@@ -10,4 +10,10 @@ export CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-$cache/target-$clone_key}"
 req_hash=$(sha256sum requirements.txt | cut -c1-12)
 export PIPELINE_VENV="${PIPELINE_VENV:-$cache/venv-$req_hash}"
 export PIPELINE_PYTHON="$PIPELINE_VENV/bin/python"
+# `pipeline frames` runs ffmpeg; without one given, the venv's static build.
+if [ -z "${PIPELINE_FFMPEG:-}" ]; then
+  for ff in "$PIPELINE_VENV"/lib/python3*/site-packages/imageio_ffmpeg/binaries/ffmpeg-*; do
+    [ -x "$ff" ] && export PIPELINE_FFMPEG="$ff" && break
+  done
+fi
 export CARGO_TERM_COLOR="${CARGO_TERM_COLOR:-never}"

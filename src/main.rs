@@ -39,6 +39,9 @@ enum Cmd {
     Stats(IngestArgs),
     /// Convert VQA conversation files (LLaVA, ShareGPT, ERIQ) into vqa shards.
     IngestVqa(vqa_cmd::IngestVqaArgs),
+    /// Decode the video frames a vqa or chunk dataset references into an
+    /// images dataset (JPEG, keyed by the reference), with ffmpeg.
+    Frames(vqa_cmd::FramesArgs),
     /// Robot recordings (ROS 1/2 bags, MCAP): topics, and decoded messages.
     Bag {
         #[command(subcommand)]
@@ -393,6 +396,7 @@ fn main() -> ExitCode {
         Cmd::Ingest(a) => cmd_ingest(a),
         Cmd::Stats(a) => cmd_stats(a),
         Cmd::IngestVqa(a) => vqa_cmd::cmd_ingest_vqa(a),
+        Cmd::Frames(a) => vqa_cmd::cmd_frames(a),
         Cmd::Jobs {
             cmd: JobsCmd::Status { dir },
         } => cmd_jobs_status(dir),

@@ -58,3 +58,85 @@ pub fn cmd_ingest_vqa(a: &IngestVqaArgs) -> Result<ExitCode> {
     }
     Ok(crate::exit_for(std::iter::once(&r)))
 }
+
+#[derive(Args)]
+pub struct FramesArgs {
+    /// A vqa or action_chunks dataset whose `<video>#frame=<N>` references
+    /// are decoded.
+    #[arg(long)]
+    from: PathBuf,
+    /// Where the referenced videos are (the chunk dataset's source root).
+    #[arg(long)]
+    video_root: PathBuf,
+    /// Output `images` dataset directory.
+    #[arg(long)]
+    out: PathBuf,
+    /// Longest side of the written images (aspect kept; 0 = as decoded).
+    #[arg(long, default_value_t = 448)]
+    max_side: u32,
+    /// JPEG quality on ffmpeg's scale, 2 (best) to 31.
+    #[arg(long, default_value_t = 3)]
+    quality: u32,
+    /// The ffmpeg binary (default: $PIPELINE_FFMPEG, else `ffmpeg` on PATH).
+    #[arg(long)]
+    ffmpeg: Option<PathBuf>,
+    /// Video files per work unit.
+    #[arg(long, default_value_t = 1)]
+    files_per_unit: usize,
+    #[command(flatten)]
+    run: crate::RunArgs,
+}
+
+pub fn cmd_frames(a: &FramesArgs) -> Result<ExitCode> {
+    let ffmpeg = a
+        .ffmpeg
+        .clone()
+        .or_else(|| std::env::var_os("PIPELINE_FFMPEG").map(PathBuf::from))
+        .unwrap_or_else(|| PathBuf::from("ffmpeg"));
+    let job = ingest::FramesJob::open(
+        &a.from,
+        &a.out,
+        ingest::FramesOptions {
+            video_root: a.video_root.clone(),
+            max_side: a.max_side,
+            quality: a.quality,
+            ffmpeg,
+            files_per_unit: a.files_per_unit,
+            shards: Default::default(),
+        },
+    )?;
+    let (exec, opts) = crate::run_options(&a.run)?;
+    let r = ingest::extract_frames(&job, &exec, &opts)?;
+    crate::print_report(&r);
+    let mut partial = false;
+    if r.committed {
+        let m = shards::Manifest::load(&a.out)?;
+        let get = |k: &str| m.attrs.get(k).and_then(|v| v.as_u64()).unwrap_or(0);
+        println!(
+            "images: {} frames in {} shards, {} references failed, {} not video frames",
+            get("images"),
+            m.shards.len(),
+            get("skipped"),
+            get("not_video")
+        );
+        let bad = m.attrs.get("bad_records").and_then(|v| v.as_array());
+        for b in bad.into_iter().flatten().take(10) {
+            println!("  FAILED {}", b.as_str().unwrap_or_default());
+        }
+        if get("skipped") > 10 {
+            let more = get("skipped") - 10;
+            println!("  ... and {more} more (attrs.bad_records lists the first 100)");
+        }
+        partial = get("skipped") > 0;
+        println!(
+            "  manifest: {}",
+            a.out.join(shards::MANIFEST_FILE).display()
+        );
+    }
+    let code = crate::exit_for(std::iter::once(&r));
+    Ok(if partial && code == ExitCode::SUCCESS {
+        ExitCode::from(2)
+    } else {
+        code
+    })
+}

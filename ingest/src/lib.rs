@@ -41,6 +41,7 @@ pub use sources::{
     open_source, Episode, EpisodeRef, ReadCounts, Segment, Source, SourceInfo, VideoStream,
 };
 pub use stages::embodied::{make_embodied_vqa, EmbodiedOptions, EmbodiedReport};
+pub use stages::frames::{extract_frames, FramesJob, FramesOptions};
 pub use stages::ingest::{compute_stats, ingest, IngestOutcome, IngestPlan};
 pub use stages::reasoning::{make_reasoning, ReasoningOptions, ReasoningReport};
 pub use stages::vqa::{

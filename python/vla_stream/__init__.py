@@ -1,5 +1,6 @@
 """Trainer-side reader of `mixed_samples` streams written by `pipeline mix`,
-its packed sequences (`PackedStream`, from `pipeline pack`), and
+its packed sequences (`PackedStream`, from `pipeline pack`), the decoded
+frames observations point at (`ImageStore`, from `pipeline frames`), and
 (`vla_stream.fact`) the FACT decoder for the policy side.
 
 Only pyarrow is needed. `MixedStream` is shaped like a torch
@@ -7,7 +8,16 @@ Only pyarrow is needed. `MixedStream` is shaped like a torch
 directly; torch is never imported here.
 """
 
+from .images import ImageStore, frame_key
 from .packed import PackedStream, load_packed_manifest
 from .reader import MixedStream, StreamError, load_manifest
 
-__all__ = ["MixedStream", "PackedStream", "StreamError", "load_manifest", "load_packed_manifest"]
+__all__ = [
+    "ImageStore",
+    "MixedStream",
+    "PackedStream",
+    "StreamError",
+    "frame_key",
+    "load_manifest",
+    "load_packed_manifest",
+]

@@ -29,6 +29,8 @@ pub enum RecordKind {
     /// A stream's samples tokenized and packed to a sequence length
     /// (`pipeline pack`).
     PackedSequences,
+    /// Referenced video frames decoded to JPEG (`pipeline frames`).
+    Images,
 }
 
 impl std::fmt::Display for RecordKind {
@@ -40,6 +42,7 @@ impl std::fmt::Display for RecordKind {
             RecordKind::Vqa => "vqa",
             RecordKind::MixedSamples => "mixed_samples",
             RecordKind::PackedSequences => "packed_sequences",
+            RecordKind::Images => "images",
         };
         f.write_str(s)
     }

@@ -3,6 +3,7 @@
 //! `pipeline make-embodied-vqa`.
 
 pub mod embodied;
+pub mod frames;
 pub mod ingest;
 pub mod reasoning;
 pub mod vqa;

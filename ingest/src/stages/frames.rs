@@ -1,0 +1,562 @@
+//! Frames a VLM can read: the video frames a `vqa` or `action_chunks`
+//! dataset references (`<video>#frame=<N>`), decoded by ffmpeg and stored as
+//! JPEG in an `images` dataset keyed by the reference.
+//!
+//! A trainer should not carry a video decoder, and decoding a frame means
+//! decoding from the previous keyframe, so frames are decoded once, here,
+//! per video file: one ffmpeg process selects every needed frame by its
+//! index (`select=eq(n,N)+...`), scales it and writes MJPEG to a pipe. Each
+//! frame's presentation time is checked against `index / frame rate`, so a
+//! variable-frame-rate file whose indices do not mean what the reference
+//! assumes is reported instead of silently giving the wrong moment. A frame
+//! that cannot be produced (a missing file, an index past the end) is a
+//! per-record error naming the file and frame; the other frames land.
+//! ffmpeg is a subprocess, not a linked library: the build stays free of
+//! codec libraries, and any ffmpeg with the codecs (AV1 for LeRobot, H.264
+//! for AgiBot) works: `--ffmpeg`, `$PIPELINE_FFMPEG`, or `ffmpeg` on PATH.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+
+use jobs::{
+    ErrorRecord, Job, JobError, UnitContext, UnitFailure, UnitOutput, UnitRecord, UnitSpec,
+};
+use records::{images_batch, images_schema, ChunkAttrs, ChunkColumns, ImageRecord, KindAttrs};
+use records::{DatasetRef, ImagesAttrs, VqaAttrs, VqaColumns};
+use serde::{Deserialize, Serialize};
+use serde_json::{json, Value};
+use shards::{InputFile, RecordKind, ShardLimits};
+
+use crate::IngestError;
+
+/// Bad references listed in the manifest (all are counted).
+const MAX_LISTED: usize = 100;
+
+/// Options of [`FramesJob`].
+#[derive(Debug, Clone, PartialEq)]
+pub struct FramesOptions {
+    /// Where the referenced files are (the source root of the chunks).
+    pub video_root: PathBuf,
+    /// Longest side of the written images (aspect kept); 0 keeps the size.
+    pub max_side: u32,
+    /// ffmpeg's MJPEG quality scale, 2 (best) to 31.
+    pub quality: u32,
+    pub ffmpeg: PathBuf,
+    /// Video files per work unit.
+    pub files_per_unit: usize,
+    pub shards: ShardLimits,
+}
+
+/// The frames wanted from one video file.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+struct VideoFrames {
+    file: String,
+    frames: Vec<i64>,
+}
+
+#[derive(Debug, Serialize, Deserialize)]
+struct UnitData {
+    shards: Vec<shards::WrittenShard>,
+    inputs: Vec<InputFile>,
+    images: u64,
+    bad: Vec<String>,
+}
+
+/// `pipeline frames` as a job: one unit per `files_per_unit` video files.
+pub struct FramesJob {
+    input: PathBuf,
+    input_kind: RecordKind,
+    input_ref: DatasetRef,
+    out: PathBuf,
+    opts: FramesOptions,
+    videos: Vec<VideoFrames>,
+    not_video: u64,
+    decoder: String,
+}
+
+impl FramesJob {
+    pub fn open(input: &Path, out: &Path, opts: FramesOptions) -> Result<Self, IngestError> {
+        if !(2..=31).contains(&opts.quality) {
+            return Err(IngestError::config(
+                "quality",
+                "must be in 2..=31 (ffmpeg -q:v)",
+            ));
+        }
+        let decoder = ffmpeg_version(&opts.ffmpeg)?;
+        let m = shards::Manifest::load(input)?;
+        let (refs, rows, manifest_xxh3) = match m.kind {
+            RecordKind::Vqa => vqa_refs(input)?,
+            RecordKind::ActionChunks => chunk_refs(input)?,
+            other => {
+                return Err(IngestError::meta(
+                    input,
+                    format!(
+                        "{other} datasets reference no frames: give a vqa or action_chunks dataset"
+                    ),
+                ))
+            }
+        };
+        let (videos, not_video) = group(refs);
+        Ok(FramesJob {
+            input: input.to_path_buf(),
+            input_kind: m.kind,
+            input_ref: DatasetRef {
+                path: input.display().to_string(),
+                manifest_xxh3,
+                rows,
+            },
+            out: out.to_path_buf(),
+            opts,
+            videos,
+            not_video,
+            decoder,
+        })
+    }
+
+    fn decode_file(&self, v: &VideoFrames, rows: &mut Vec<ImageRecord>, bad: &mut Vec<String>) {
+        let path = self.opts.video_root.join(&v.file);
+        let bad_all = |bad: &mut Vec<String>, reason: &str| {
+            bad.extend(
+                v.frames
+                    .iter()
+                    .map(|f| format!("{}: frame {f}: {reason}", v.file)),
+            );
+        };
+        if !path.is_file() {
+            return bad_all(
+                bad,
+                &format!("no such file under {}", self.opts.video_root.display()),
+            );
+        }
+        match decode(&self.opts, &path, &v.frames) {
+            Err(reason) => bad_all(bad, &reason),
+            Ok(decoded) => {
+                for (frame, got) in v.frames.iter().zip(decoded) {
+                    match got {
+                        Ok(d) => rows.push(ImageRecord {
+                            key: format!("{}#frame={frame}", v.file),
+                            file: v.file.clone(),
+                            frame_index: *frame,
+                            timestamp: d.time,
+                            width: d.width,
+                            height: d.height,
+                            jpeg: d.jpeg,
+                        }),
+                        Err(reason) => bad.push(format!("{}: frame {frame}: {reason}", v.file)),
+                    }
+                }
+            }
+        }
+    }
+}
+
+fn vqa_refs(dir: &Path) -> Result<(Vec<String>, u64, String), IngestError> {
+    let ds = VqaAttrs::open(dir)?;
+    let mut refs = Vec::new();
+    for rb in ds.shards.iter() {
+        let rb = rb?;
+        let c = VqaColumns::new(&rb).map_err(|e| records::RecordError::column(dir, e))?;
+        for i in 0..rb.num_rows() {
+            refs.extend(c.image_paths(i).map(str::to_string));
+        }
+    }
+    Ok((refs, ds.shards.len(), ds.manifest_xxh3))
+}
+
+fn chunk_refs(dir: &Path) -> Result<(Vec<String>, u64, String), IngestError> {
+    let ds = ChunkAttrs::open(dir)?;
+    let (h, s) = (ds.attrs.horizon, ds.attrs.slots);
+    let mut refs = Vec::new();
+    for rb in ds.shards.iter() {
+        let rb = rb?;
+        let c = ChunkColumns::new(&rb, h, s).map_err(|e| records::RecordError::column(dir, e))?;
+        for i in 0..rb.num_rows() {
+            refs.extend(
+                c.video
+                    .row(i)
+                    .map(|v| format!("{}#frame={}", v.path, v.frame_index)),
+            );
+        }
+    }
+    Ok((refs, ds.shards.len(), ds.manifest_xxh3))
+}
+
+/// Distinct frames per video file, in file and frame order; references that
+/// are not `<file>#frame=<N>` of a plain file (RLDS `file#record`, HDF5
+/// `file#/dataset`, image paths) are counted apart.
+fn group(refs: Vec<String>) -> (Vec<VideoFrames>, u64) {
+    let mut by_file: BTreeMap<String, std::collections::BTreeSet<i64>> = BTreeMap::new();
+    let mut not_video = std::collections::BTreeSet::new();
+    for r in refs {
+        match r.rsplit_once("#frame=") {
+            Some((file, n)) if !file.contains('#') => match n.parse::<i64>() {
+                Ok(n) if n >= 0 => {
+                    by_file.entry(file.to_string()).or_default().insert(n);
+                }
+                _ => {
+                    not_video.insert(r);
+                }
+            },
+            _ => {
+                not_video.insert(r);
+            }
+        }
+    }
+    let videos = by_file
+        .into_iter()
+        .map(|(file, f)| VideoFrames {
+            file,
+            frames: f.into_iter().collect(),
+        })
+        .collect();
+    (videos, not_video.len() as u64)
+}
+
+/// The first line of `ffmpeg -version`, or an error saying what to install.
+fn ffmpeg_version(ffmpeg: &Path) -> Result<String, IngestError> {
+    let out = Command::new(ffmpeg).arg("-version").output().map_err(|e| {
+        IngestError::config(
+            "ffmpeg",
+            format!(
+                "cannot run {} ({e}): install ffmpeg (Debian: apt install ffmpeg), or pass \
+                 --ffmpeg PATH / set PIPELINE_FFMPEG",
+                ffmpeg.display()
+            ),
+        )
+    })?;
+    let text = String::from_utf8_lossy(&out.stdout);
+    Ok(text.lines().next().unwrap_or_default().to_string())
+}
+
+struct Decoded {
+    time: f64,
+    width: i32,
+    height: i32,
+    jpeg: Vec<u8>,
+}
+
+/// Runs of consecutive frame indices `[first, last]` of sorted `frames`.
+fn runs(frames: &[i64]) -> Vec<(i64, i64)> {
+    let mut out: Vec<(i64, i64)> = Vec::new();
+    for &f in frames {
+        match out.last_mut() {
+            Some((_, last)) if *last + 1 == f => *last = f,
+            _ => out.push((f, f)),
+        }
+    }
+    out
+}
+
+/// Runs selected by one ffmpeg process (its select expression stays short).
+const RUNS_PER_CALL: usize = 64;
+
+/// Every frame of `frames` (sorted, distinct) of the video at `path`, in
+/// order; `Err` for the whole file when ffmpeg cannot read it.
+fn decode(
+    opts: &FramesOptions,
+    path: &Path,
+    frames: &[i64],
+) -> Result<Vec<Result<Decoded, String>>, String> {
+    let mut out = Vec::with_capacity(frames.len());
+    let all = runs(frames);
+    for batch in all.chunks(RUNS_PER_CALL) {
+        let (a, b) = (batch[0].0, batch[batch.len() - 1].1);
+        let wanted: Vec<i64> = frames
+            .iter()
+            .copied()
+            .filter(|f| (a..=b).contains(f))
+            .collect();
+        out.extend(decode_runs(opts, path, batch, &wanted)?);
+    }
+    Ok(out)
+}
+
+/// The frames of `runs` (which are `wanted`) from one ffmpeg process.
+fn decode_runs(
+    opts: &FramesOptions,
+    path: &Path,
+    runs: &[(i64, i64)],
+    wanted: &[i64],
+) -> Result<Vec<Result<Decoded, String>>, String> {
+    let select: Vec<String> = runs
+        .iter()
+        .map(|(a, b)| format!("between(n\\,{a}\\,{b})"))
+        .collect();
+    let mut vf = format!("select='{}',showinfo", select.join("+"));
+    if opts.max_side > 0 {
+        let s = opts.max_side;
+        vf.push_str(&format!(
+            ",scale='min({s},iw)':'min({s},ih)':force_original_aspect_ratio=decrease"
+        ));
+    }
+    let out = Command::new(&opts.ffmpeg)
+        .args(["-hide_banner", "-nostdin", "-nostats", "-v", "info", "-i"])
+        .arg(path)
+        .args([
+            "-vf",
+            &vf,
+            "-fps_mode",
+            "passthrough",
+            "-f",
+            "image2pipe",
+            "-c:v",
+            "mjpeg",
+        ])
+        .args(["-q:v", &opts.quality.to_string(), "-"])
+        .stdin(Stdio::null())
+        .output()
+        .map_err(|e| format!("running {}: {e}", opts.ffmpeg.display()))?;
+    let log = String::from_utf8_lossy(&out.stderr);
+    if !out.status.success() {
+        let last = log
+            .lines()
+            .rev()
+            .find(|l| !l.trim().is_empty())
+            .unwrap_or_default();
+        return Err(format!("ffmpeg failed ({}): {last}", out.status));
+    }
+    let rate = frame_rate(&log).ok_or("ffmpeg reported no frame rate")?;
+    let times = pts_times(&log);
+    let images = split_jpegs(&out.stdout);
+    if images.len() != times.len() {
+        return Err(format!(
+            "ffmpeg wrote {} images for {} selected frames",
+            images.len(),
+            times.len()
+        ));
+    }
+    let mut got: BTreeMap<i64, (f64, &[u8])> = BTreeMap::new();
+    for (t, jpeg) in times.into_iter().zip(images) {
+        got.insert((t * rate).round() as i64, (t, jpeg));
+    }
+    Ok(wanted
+        .iter()
+        .map(|f| {
+            let (t, jpeg) = got.get(f).ok_or_else(|| {
+                "not in the video (past its last frame, or frame times are not index / rate)"
+                    .to_string()
+            })?;
+            let expected = *f as f64 / rate;
+            if (t - expected).abs() > 0.5 / rate {
+                return Err(format!(
+                    "decoded at {t} s, expected {expected} s (variable frame rate?)"
+                ));
+            }
+            let (width, height) =
+                jpeg_size(jpeg).ok_or("ffmpeg wrote an image without a frame header")?;
+            Ok(Decoded {
+                time: *t,
+                width,
+                height,
+                jpeg: jpeg.to_vec(),
+            })
+        })
+        .collect())
+}
+
+/// The input frame rate showinfo reports (`frame_rate: 30/1`).
+fn frame_rate(log: &str) -> Option<f64> {
+    let line = log.lines().find(|l| l.contains("config in time_base"))?;
+    let r = line.split("frame_rate:").nth(1)?.trim();
+    let (n, d) = r.split_once('/')?;
+    let (n, d): (f64, f64) = (n.trim().parse().ok()?, d.trim().parse().ok()?);
+    (n > 0.0 && d > 0.0).then_some(n / d)
+}
+
+/// Presentation times (s) of the frames showinfo saw, in order.
+fn pts_times(log: &str) -> Vec<f64> {
+    log.lines()
+        .filter(|l| l.contains("showinfo") && l.contains(" n:"))
+        .filter_map(|l| {
+            l.split("pts_time:")
+                .nth(1)?
+                .split_whitespace()
+                .next()?
+                .parse()
+                .ok()
+        })
+        .collect()
+}
+
+/// The JPEG files of an MJPEG stream: each from its SOI (FF D8) to its EOI
+/// (FF D9); inside entropy-coded data an FF byte is always followed by 00
+/// or a restart marker, so FF D9 only ends an image.
+fn split_jpegs(stream: &[u8]) -> Vec<&[u8]> {
+    let mut out = Vec::new();
+    let mut start = None;
+    let mut i = 0;
+    while i + 1 < stream.len() {
+        match (stream[i], stream[i + 1], start) {
+            (0xFF, 0xD8, None) => {
+                start = Some(i);
+                i += 2;
+            }
+            (0xFF, 0xD9, Some(s)) => {
+                out.push(&stream[s..i + 2]);
+                start = None;
+                i += 2;
+            }
+            _ => i += 1,
+        }
+    }
+    out
+}
+
+/// Width and height from a JPEG's start-of-frame segment.
+fn jpeg_size(jpeg: &[u8]) -> Option<(i32, i32)> {
+    let mut i = 2;
+    while i + 9 < jpeg.len() {
+        if jpeg[i] != 0xFF {
+            return None;
+        }
+        let marker = jpeg[i + 1];
+        let len = u16::from_be_bytes([jpeg[i + 2], jpeg[i + 3]]) as usize;
+        if matches!(marker, 0xC0..=0xC3 | 0xC5..=0xC7 | 0xC9..=0xCB | 0xCD..=0xCF) {
+            let h = u16::from_be_bytes([jpeg[i + 5], jpeg[i + 6]]);
+            let w = u16::from_be_bytes([jpeg[i + 7], jpeg[i + 8]]);
+            return Some((w as i32, h as i32));
+        }
+        i += 2 + len;
+    }
+    None
+}
+
+impl Job for FramesJob {
+    fn kind(&self) -> &str {
+        "frames"
+    }
+
+    fn config(&self) -> Value {
+        json!({
+            "input": {"path": self.input.display().to_string(), "kind": self.input_kind.to_string(),
+                      "manifest_xxh3": self.input_ref.manifest_xxh3},
+            "video_root": self.opts.video_root.display().to_string(),
+            "max_side": self.opts.max_side,
+            "quality": self.opts.quality,
+            "decoder": self.decoder,
+            "files_per_unit": self.opts.files_per_unit,
+            "shards": self.opts.shards,
+        })
+    }
+
+    fn output_root(&self) -> PathBuf {
+        self.out.clone()
+    }
+
+    fn plan(&self) -> Result<Vec<UnitSpec>, JobError> {
+        Ok(self
+            .videos
+            .chunks(self.opts.files_per_unit.max(1))
+            .enumerate()
+            .map(|(i, group)| UnitSpec {
+                id: i as u32,
+                label: match group {
+                    [one] => one.file.clone(),
+                    [first, .., last] => format!("{} .. {}", first.file, last.file),
+                    [] => String::new(),
+                },
+                weight: group.iter().map(|v| v.frames.len() as u64).sum(),
+                payload: serde_json::to_value(group).expect("payload serializes"),
+            })
+            .collect())
+    }
+
+    fn run_unit(&self, unit: &UnitSpec, ctx: &UnitContext) -> Result<UnitOutput, UnitFailure> {
+        let group: Vec<VideoFrames> = serde_json::from_value(unit.payload.clone())
+            .map_err(|e| UnitFailure::new(e.to_string()))?;
+        let (mut rows, mut bad, mut inputs) = (Vec::new(), Vec::new(), Vec::new());
+        for v in &group {
+            self.decode_file(v, &mut rows, &mut bad);
+            let path = self.opts.video_root.join(&v.file);
+            if let Ok((bytes, xxh3)) = shards::fsio::file_xxh3(&path) {
+                inputs.push(InputFile {
+                    path: v.file.clone(),
+                    bytes,
+                    xxh3,
+                });
+            }
+            ctx.add_items(v.frames.len() as u64);
+        }
+        let mut w = jobs::unit_shard_writer(
+            &self.out,
+            unit.id,
+            images_schema(),
+            self.opts.shards.clone(),
+        )
+        .map_err(|e| UnitFailure::new(e.to_string()))?;
+        for block in rows.chunks(256) {
+            w.write(&images_batch(block))
+                .map_err(|e| UnitFailure::new(e.to_string()))?;
+        }
+        let written = w.finish().map_err(|e| UnitFailure::new(e.to_string()))?;
+        let images = rows.len() as u64;
+        let data = serde_json::to_value(UnitData {
+            shards: written.clone(),
+            inputs,
+            images,
+            bad,
+        })
+        .expect("unit data serializes");
+        Ok(jobs::shard_unit_output(&written, images, images, data))
+    }
+
+    fn commit(&self, done: &[UnitRecord], failed: &[ErrorRecord]) -> Result<(), JobError> {
+        let mut m = jobs::manifest_of_units(
+            RecordKind::Images,
+            shards::schema_fingerprint(&images_schema()),
+            done,
+        )?;
+        let (mut images, mut bad, mut inputs) = (0u64, Vec::new(), Vec::new());
+        for d in done {
+            let data: UnitData = serde_json::from_value(d.output.data.clone())
+                .map_err(|e| JobError::Commit(format!("unit {}: {e}", d.unit)))?;
+            images += data.images;
+            bad.extend(data.bad);
+            inputs.extend(data.inputs);
+        }
+        let skipped = bad.len() as u64;
+        bad.truncate(MAX_LISTED);
+        ImagesAttrs {
+            images_format: 1,
+            source: self.input_ref.clone(),
+            source_kind: self.input_kind.to_string(),
+            video_root: self.opts.video_root.display().to_string(),
+            decode: json!({"max_side": self.opts.max_side, "jpeg_quality": self.opts.quality,
+                           "decoder": self.decoder}),
+            images,
+            bad_records: bad,
+            skipped,
+            not_video: self.not_video,
+            failed_units: jobs::failed_units_attr(failed),
+        }
+        .write_into(&mut m);
+        let (mb, mx) = shards::fsio::file_xxh3(&self.input.join(shards::MANIFEST_FILE))?;
+        inputs.insert(
+            0,
+            InputFile {
+                path: "source/manifest.json".into(),
+                bytes: mb,
+                xxh3: mx,
+            },
+        );
+        m.provenance = jobs::provenance(&self.config(), inputs);
+        m.store(&self.out)?;
+        Ok(())
+    }
+
+    fn clear_outputs(&self) -> Result<(), JobError> {
+        jobs::clear_shard_dataset(&self.out)
+    }
+}
+
+/// Runs the job (resumable like every job: a finished unit is not redone).
+pub fn extract_frames(
+    job: &FramesJob,
+    exec: &dyn jobs::Executor,
+    opts: &jobs::RunOptions,
+) -> Result<jobs::JobReport, IngestError> {
+    std::fs::create_dir_all(&job.out).map_err(|e| IngestError::io(&job.out, e))?;
+    let dir = job.out.join(records::JOBS_DIR).join("frames");
+    jobs::run(job, &dir, exec, opts).map_err(IngestError::Job)
+}

@@ -1,0 +1,111 @@
+//! `pipeline frames`: the video frames a chunk dataset references, decoded
+//! by ffmpeg into an `images` dataset, checked frame by frame against PyAV
+//! (tests/python/check_frames.py), with a missing video as per-record
+//! errors and a rerun that resumes to the same bytes.
+
+mod common;
+
+use std::path::{Path, PathBuf};
+
+use common::*;
+
+/// The ffmpeg the suite runs: `$PIPELINE_FFMPEG` (scripts/env.sh sets it),
+/// else the venv's imageio-ffmpeg build.
+fn ffmpeg() -> PathBuf {
+    if let Some(p) = std::env::var_os("PIPELINE_FFMPEG") {
+        return PathBuf::from(p);
+    }
+    let o = std::process::Command::new(python())
+        .args([
+            "-c",
+            "import imageio_ffmpeg; print(imageio_ffmpeg.get_ffmpeg_exe())",
+        ])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "no ffmpeg: {}", text(&o));
+    PathBuf::from(String::from_utf8_lossy(&o.stdout).trim())
+}
+
+fn g1() -> PathBuf {
+    repo().join("data/lerobot-v21-unitree-g1")
+}
+
+/// G1 episodes 1, 2 (their head-camera videos are published) and 3 (not).
+fn chunks(dir: &Path) -> PathBuf {
+    let cfg = std::fs::read_to_string(repo().join("configs/demo-g1.toml"))
+        .unwrap()
+        .replace("\"../data/", &format!("\"{}/data/", repo().display()))
+        .replace(
+            "embodiment = \"unitree_g1_inspire\"",
+            "embodiment = \"unitree_g1_inspire\"\nepisodes = [1, 2, 3]",
+        );
+    let p = dir.join("g1.toml");
+    std::fs::write(&p, cfg).unwrap();
+    let out = dir.join("chunks");
+    let o = ingest(&p, &out, &[]);
+    assert!(o.status.success(), "{}", text(&o));
+    out
+}
+
+fn frames(from: &Path, out: &Path) -> std::process::Output {
+    run(&[
+        "frames",
+        "--from",
+        from.to_str().unwrap(),
+        "--video-root",
+        g1().to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--ffmpeg",
+        ffmpeg().to_str().unwrap(),
+        "--no-progress",
+    ])
+}
+
+#[test]
+fn referenced_frames_are_the_frames_pyav_decodes_and_a_missing_video_fails_its_records() {
+    let t = tempfile::tempdir().unwrap();
+    let chunks = chunks(t.path());
+    let out = t.path().join("images");
+    let o = frames(&chunks, &out);
+    // Episode 3's video is not published: its frames fail by name, exit 2.
+    assert_eq!(o.status.code(), Some(2), "{}", text(&o));
+    assert!(
+        text(&o).contains("episode_000003.mp4: frame 0: no such file"),
+        "{}",
+        text(&o)
+    );
+    let c = std::process::Command::new(python())
+        .arg(repo().join("tests/python/check_frames.py"))
+        .args([&out, &g1()])
+        .arg("448")
+        .output()
+        .unwrap();
+    assert!(c.status.success(), "{}", text(&c));
+    println!("{}", String::from_utf8_lossy(&c.stdout).trim());
+    // One image per distinct referenced frame: stride 1, one camera, so one
+    // per chunk of episodes 1 and 2; episode 3's all failed.
+    let m: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("manifest.json")).unwrap()).unwrap();
+    let per_episode = |ep: i64| {
+        let q = run(&[
+            "query",
+            chunks.to_str().unwrap(),
+            &format!("SELECT COUNT(*) AS n FROM data WHERE episode_index = {ep}"),
+            "--format",
+            "jsonl",
+        ]);
+        assert!(q.status.success(), "{}", text(&q));
+        let v: serde_json::Value =
+            serde_json::from_str(String::from_utf8_lossy(&q.stdout).trim()).unwrap();
+        v["n"].as_u64().unwrap()
+    };
+    assert_eq!(m["attrs"]["images"], per_episode(1) + per_episode(2));
+    assert_eq!(m["attrs"]["skipped"], per_episode(3));
+    // A rerun finds every unit done and commits the same bytes.
+    let before = std::fs::read(out.join("manifest.json")).unwrap();
+    let o = frames(&chunks, &out);
+    assert_eq!(o.status.code(), Some(2), "{}", text(&o));
+    assert!(text(&o).contains(" 0 ran, 0 failed"), "{}", text(&o));
+    assert_eq!(std::fs::read(out.join("manifest.json")).unwrap(), before);
+}

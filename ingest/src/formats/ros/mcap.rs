@@ -166,19 +166,27 @@ impl Backing {
         Ok(reader.finish())
     }
 
-    /// One whole top-level record at `offset` of `len` bytes (opcode and
-    /// length included), checked to be an `opcode` record of that length.
-    fn record_at(&self, offset: u64, len: u64, opcode: u8) -> Result<Cow<'_, [u8]>, String> {
+    /// One whole top-level `what` record (`chunk`, `metadata`, ...) at
+    /// `offset` of `len` bytes (opcode and length included), as its index
+    /// states, checked to be an `opcode` record of that length.
+    fn record_at(
+        &self,
+        what: &str,
+        offset: u64,
+        len: u64,
+        opcode: u8,
+    ) -> Result<Cow<'_, [u8]>, String> {
+        if span(offset, len, self.len() as usize).is_none() {
+            return Err(format!("{what} runs past the end of the file"));
+        }
         let rec = self.read_at(offset, len)?;
         if rec.len() < 9 || rec[0] != opcode {
-            return Err(format!(
-                "byte {offset} is not a record of opcode {opcode:#04x}"
-            ));
+            return Err(format!("{what} index does not point at a {what} record"));
         }
         let body = u64::from_le_bytes(rec[1..9].try_into().unwrap_or_default());
         if body != rec.len() as u64 - 9 {
             return Err(format!(
-                "record at byte {offset} is {body} bytes long, its index says {}",
+                "{what} record length {body} disagrees with the {what} index ({})",
                 rec.len() - 9
             ));
         }
@@ -316,7 +324,9 @@ impl McapFile {
             );
         }
         for m in &summary.metadata_indexes {
-            let rec = self.data.record_at(m.offset, m.length, op::METADATA)?;
+            let rec = self
+                .data
+                .record_at("metadata", m.offset, m.length, op::METADATA)?;
             match mcap::parse_record(op::METADATA, &rec[9..]) {
                 Ok(Record::Metadata(rec)) => {
                     for (k, v) in rec.metadata {
@@ -328,7 +338,9 @@ impl McapFile {
             }
         }
         for a in &summary.attachment_indexes {
-            let rec = self.data.record_at(a.offset, a.length, op::ATTACHMENT)?;
+            let rec = self
+                .data
+                .record_at("attachment", a.offset, a.length, op::ATTACHMENT)?;
             match mcap::parse_record(op::ATTACHMENT, &rec[9..]) {
                 Ok(Record::Attachment { header, data, .. }) => {
                     self.metadata.insert(
@@ -467,8 +479,8 @@ impl McapFile {
         let off = c.chunk_start_offset;
         let rec = self
             .data
-            .record_at(off, c.chunk_length, op::CHUNK)
-            .map_err(|reason| container(&self.path, off, format!("chunk index: {reason}")))?;
+            .record_at("chunk", off, c.chunk_length, op::CHUNK)
+            .map_err(|reason| container(&self.path, off, reason))?;
         let (header, data) = match mcap::parse_record(op::CHUNK, &rec[9..]) {
             Ok(Record::Chunk { header, data }) => (header, data),
             Ok(_) => return Err(container(&self.path, off, "not a chunk record")),

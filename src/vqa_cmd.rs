@@ -83,6 +83,10 @@ pub struct FramesArgs {
     /// Video files per work unit.
     #[arg(long, default_value_t = 1)]
     files_per_unit: usize,
+    /// Of a chunk dataset from several sources: the source (chunk `dataset`)
+    /// whose frames are decoded, under --video-root.
+    #[arg(long)]
+    dataset: Option<String>,
     #[command(flatten)]
     run: crate::RunArgs,
 }
@@ -102,6 +106,7 @@ pub fn cmd_frames(a: &FramesArgs) -> Result<ExitCode> {
             quality: a.quality,
             ffmpeg,
             files_per_unit: a.files_per_unit,
+            dataset: a.dataset.clone(),
             shards: Default::default(),
         },
     )?;

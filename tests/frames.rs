@@ -9,23 +9,6 @@ use std::path::{Path, PathBuf};
 
 use common::*;
 
-/// The ffmpeg the suite runs: `$PIPELINE_FFMPEG` (scripts/env.sh sets it),
-/// else the venv's imageio-ffmpeg build.
-fn ffmpeg() -> PathBuf {
-    if let Some(p) = std::env::var_os("PIPELINE_FFMPEG") {
-        return PathBuf::from(p);
-    }
-    let o = std::process::Command::new(python())
-        .args([
-            "-c",
-            "import imageio_ffmpeg; print(imageio_ffmpeg.get_ffmpeg_exe())",
-        ])
-        .output()
-        .unwrap();
-    assert!(o.status.success(), "no ffmpeg: {}", text(&o));
-    PathBuf::from(String::from_utf8_lossy(&o.stdout).trim())
-}
-
 fn g1() -> PathBuf {
     repo().join("data/lerobot-v21-unitree-g1")
 }

@@ -1068,3 +1068,50 @@ fn agibot_segments_become_multiple_choice_questions_true_to_the_annotations() {
     assert!(!o.status.success());
     assert!(text(&o).contains("head_color"), "{}", text(&o));
 }
+
+#[test]
+fn aloha_image_rows_become_images_equal_to_h5py_and_pillow() {
+    let t = tempfile::tempdir().unwrap();
+    let cfg = config_from(t.path(), "aloha-fixture.toml", &[]);
+    let chunks = t.path().join("chunks");
+    let o = ingest(&cfg, &chunks, &[]);
+    assert!(o.status.success(), "{}", text(&o));
+    let root = fixtures().join("aloha");
+    let frames = |extra: &[&str], out: &Path| {
+        let mut a = vec![
+            "frames",
+            "--from",
+            chunks.to_str().unwrap(),
+            "--video-root",
+            root.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+            "--no-progress",
+        ];
+        a.extend_from_slice(extra);
+        let ff = ffmpeg();
+        let mut a: Vec<String> = a.into_iter().map(String::from).collect();
+        a.extend(["--ffmpeg".to_string(), ff.display().to_string()]);
+        run(&a.iter().map(String::as_str).collect::<Vec<_>>())
+    };
+    // Two sources, two roots: which one must be said.
+    let o = frames(&[], &t.path().join("both"));
+    assert!(!o.status.success());
+    assert!(
+        text(&o).contains("2 sources (aloha, arx_x7s)"),
+        "{}",
+        text(&o)
+    );
+    // Raw (episode 0) and JPEG rows with and without compress_len (1, 2).
+    let out = t.path().join("images");
+    let o = frames(&["--dataset", "aloha"], &out);
+    assert_eq!(o.status.code(), Some(0), "{}", text(&o));
+    let c = std::process::Command::new(python())
+        .arg(repo().join("tests/python/check_frames.py"))
+        .args([&out, &root])
+        .arg("448")
+        .output()
+        .unwrap();
+    assert!(c.status.success(), "{}", text(&c));
+    println!("{}", String::from_utf8_lossy(&c.stdout).trim());
+}

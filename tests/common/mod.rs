@@ -142,3 +142,20 @@ pub fn copy_tree(src: &Path, dst: &Path) {
         }
     }
 }
+
+/// The ffmpeg `pipeline frames` runs in the suite: `$PIPELINE_FFMPEG`
+/// (scripts/env.sh sets it), else the venv's imageio-ffmpeg build.
+pub fn ffmpeg() -> PathBuf {
+    if let Some(p) = std::env::var_os("PIPELINE_FFMPEG") {
+        return PathBuf::from(p);
+    }
+    let o = std::process::Command::new(python())
+        .args([
+            "-c",
+            "import imageio_ffmpeg; print(imageio_ffmpeg.get_ffmpeg_exe())",
+        ])
+        .output()
+        .expect("the venv python runs");
+    assert!(o.status.success(), "no ffmpeg: {}", text(&o));
+    PathBuf::from(String::from_utf8_lossy(&o.stdout).trim())
+}

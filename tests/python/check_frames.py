@@ -4,7 +4,9 @@ Usage: check_frames.py IMAGES_DIR VIDEO_ROOT MAX_SIDE
 
 For every row: Pillow decodes the stored JPEG; PyAV (its own FFmpeg
 libraries) decodes frame `frame_index` of `file` by counting decoded frames
-from the start; the two must agree in presence time (1e-6 s), size (the
+from the start, or, for an HDF5 image dataset (`file#/dataset`), h5py reads
+row `frame_index` (raw RGB, or an encoded image Pillow decodes); they must
+agree in presentation time (1e-6 s; NaN for HDF5 rows), size (the
 frame scaled to fit MAX_SIDE, aspect kept, 0 = unscaled) and pixels (PSNR
 above 30 dB against the frame scaled the same way by Pillow), and the row's
 key and xxh3 must be those of its reference and bytes. Prints the count and
@@ -12,6 +14,7 @@ the lowest PSNR. Nothing here imports the pipeline's code.
 """
 import io
 import json
+import math
 import sys
 from pathlib import Path
 
@@ -31,41 +34,64 @@ m = json.loads((out / "manifest.json").read_text())
 assert m["kind"] == "images", m["kind"]
 rows = [r for s in m["shards"] for r in pq.read_table(out / s["file"]).to_pylist()]
 assert rows, "no images"
+def fit(img):
+    if max_side and max(img.size) > max_side:
+        s = max_side / max(img.size)
+        img = img.resize((round(img.width * s), round(img.height * s)), Image.BILINEAR)
+    return img
+
+
+def compare(r, ref, where):
+    """PSNR of the stored JPEG against `ref` scaled to fit; size and bytes checks."""
+    ref = fit(ref)
+    img = Image.open(io.BytesIO(r["jpeg"]))
+    assert img.format == "JPEG" and img.size == (r["width"], r["height"]), (where, img.size)
+    assert abs(img.width - ref.width) <= 1 and abs(img.height - ref.height) <= 1, (img.size, ref.size)
+    a = np.asarray(img.convert("RGB").resize(ref.size), dtype=np.float64)
+    b = np.asarray(ref.convert("RGB"), dtype=np.float64)
+    psnr = 10 * np.log10(255**2 / max(np.mean((a - b) ** 2), 1e-9))
+    assert psnr > 30, (where, psnr)
+    assert r["xxh3"] == xxhash.xxh3_64_hexdigest(r["jpeg"]), r["key"]
+    return psnr
+
+
 by_file = {}
 for r in rows:
-    by_file.setdefault(r["file"], []).append(r)
+    by_file.setdefault(r["key"].rsplit("#frame=", 1)[0], []).append(r)
 worst, n = 99.0, 0
-for file, want in sorted(by_file.items()):
+for loc, want in sorted(by_file.items()):
+    if "#" in loc:
+        # An HDF5 image dataset: row = frame, raw (H, W, 3) or an encoded image.
+        import h5py
+        file, dataset = loc.split("#", 1)
+        with h5py.File(root / file, "r") as f:
+            ds = f[dataset]
+            for r in want:
+                row = ds[r["frame_index"]]
+                ref = Image.fromarray(row) if row.ndim == 3 else Image.open(io.BytesIO(row.tobytes()))
+                assert r["file"] == file and math.isnan(r["timestamp"]), r["key"]
+                worst, n = min(worst, compare(r, ref, r["key"])), n + 1
+        continue
     need = {r["frame_index"]: r for r in want}
-    with av.open(str(root / file)) as c:
+    with av.open(str(root / loc)) as c:
         for k, frame in enumerate(c.decode(video=0)):
             if k > max(need):
                 break
-            r = need.get(k)
+            r = need.pop(k, None)
             if r is None:
                 continue
-            assert abs(r["timestamp"] - frame.time) < 1e-6, (file, k, r["timestamp"], frame.time)
-            ref = frame.to_image()
-            if max_side and max(ref.size) > max_side:
-                s = max_side / max(ref.size)
-                ref = ref.resize((round(ref.width * s), round(ref.height * s)), Image.BILINEAR)
-            img = Image.open(io.BytesIO(r["jpeg"]))
-            assert img.format == "JPEG" and img.size == (r["width"], r["height"]), (file, k, img.size)
-            assert abs(img.width - ref.width) <= 1 and abs(img.height - ref.height) <= 1, (img.size, ref.size)
-            a = np.asarray(img.convert("RGB").resize(ref.size), dtype=np.float64)
-            b = np.asarray(ref.convert("RGB"), dtype=np.float64)
-            psnr = 10 * np.log10(255**2 / max(np.mean((a - b) ** 2), 1e-9))
-            assert psnr > 30, (file, k, psnr)
-            assert r["key"] == f"{file}#frame={k}", r["key"]
-            assert r["xxh3"] == xxhash.xxh3_64_hexdigest(r["jpeg"]), r["key"]
-            worst, n = min(worst, psnr), n + 1
-    assert n == sum(len(v) for f, v in by_file.items() if f <= file), (file, n)
+            assert abs(r["timestamp"] - frame.time) < 1e-6, (loc, k, r["timestamp"], frame.time)
+            assert r["key"] == f"{loc}#frame={k}" and r["file"] == loc, r["key"]
+            worst, n = min(worst, compare(r, frame.to_image(), r["key"])), n + 1
+    assert not need, (loc, sorted(need)[:5])
+assert n == len(rows), (n, len(rows))
 # The trainer-side store hands back the same bytes for each reference, as a
 # mixed stream's video-frame observation names it, and nothing for others.
 store = ImageStore(str(out))
 assert len(store) == len(rows)
 for r in rows:
-    obs = {"kind": "video_frame", "path": r["file"], "frame_index": r["frame_index"]}
+    obs = {"kind": "video_frame", "path": r["key"].rsplit("#frame=", 1)[0], "frame_index": r["frame_index"]}
     assert store[frame_key(obs)] == r["jpeg"], r["key"]
 assert store.get("videos/none.mp4#frame=0") is None
-print(f"{n} frames equal to PyAV's (lowest PSNR {worst:.1f} dB); ImageStore returns all {len(rows)}")
+print(f"{n} frames equal to the reference decoders' (lowest PSNR {worst:.1f} dB); "
+      f"ImageStore returns all {len(rows)}")

@@ -28,6 +28,9 @@ use crate::IngestError;
 /// How much larger than the whole file a compressed dataset may be.
 pub(crate) const MAX_EXPANSION: u64 = 256;
 
+/// The largest single row [`H5::read_u8_row`] reads (a 4K RGB frame is 25 MB).
+pub(crate) const MAX_ROW_BYTES: u64 = 256 << 20;
+
 /// A numeric dataset read as f64, row-major.
 #[derive(Debug, Clone)]
 pub(crate) struct Matrix {
@@ -163,6 +166,41 @@ impl H5 {
             ));
         }
         Ok(elems as usize)
+    }
+
+    /// Row `r` of a uint8 dataset (every other dimension), flattened.
+    /// Rows are at most [`MAX_ROW_BYTES`].
+    pub fn read_u8_row(&self, key: &str, r: usize) -> Result<Vec<u8>, String> {
+        let ds = self
+            .dataset(key)?
+            .ok_or_else(|| format!("{key} is missing"))?;
+        let shape = ds
+            .get_shape()
+            .map_err(|e| format!("{key}: cannot read the shape: {e}"))?;
+        // One row, bounded by itself rather than by the file: a chunked
+        // dataset's unwritten rows read as its fill value.
+        let row_bytes = shape
+            .iter()
+            .skip(1)
+            .try_fold(1u64, |a, &d| a.checked_mul(d as u64));
+        if row_bytes.is_none_or(|b| b > MAX_ROW_BYTES) {
+            return Err(format!(
+                "{key}: rows of shape {} are over {MAX_ROW_BYTES} bytes",
+                shape_text(&shape[1..])
+            ));
+        }
+        if shape.first().is_none_or(|&n| r >= n) {
+            return Err(format!(
+                "{key} has no row {r} (shape {})",
+                shape_text(&shape)
+            ));
+        }
+        let mut parts: Vec<hdf5::SliceOrIndex> = vec![r.into()];
+        parts.extend((1..shape.len()).map(|_| hdf5::SliceOrIndex::from(..)));
+        let row = ds
+            .read_slice::<u8, _, ndarray::IxDyn>(hdf5::Hyperslab::from(parts))
+            .map_err(|e| format!("{key}: reading row {r} failed: {e}"))?;
+        Ok(row.iter().copied().collect())
     }
 
     /// A numeric dataset as f64 (integers and float32 are converted), or

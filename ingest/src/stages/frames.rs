@@ -45,14 +45,30 @@ pub struct FramesOptions {
     pub ffmpeg: PathBuf,
     /// Video files per work unit.
     pub files_per_unit: usize,
+    /// Of a chunk dataset from several sources, the one whose frames are
+    /// decoded (their files live under different roots).
+    pub dataset: Option<String>,
     pub shards: ShardLimits,
 }
 
-/// The frames wanted from one video file.
+/// The frames wanted from one video file, or from one image dataset of an
+/// HDF5 file (ALOHA layout: one row per frame, raw or an encoded image).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 struct VideoFrames {
     file: String,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    dataset: Option<String>,
     frames: Vec<i64>,
+}
+
+impl VideoFrames {
+    /// What the references name before `#frame=`.
+    fn reference(&self) -> String {
+        match &self.dataset {
+            Some(d) => format!("{}#{d}", self.file),
+            None => self.file.clone(),
+        }
+    }
 }
 
 #[derive(Debug, Serialize, Deserialize)]
@@ -87,7 +103,7 @@ impl FramesJob {
         let m = shards::Manifest::load(input)?;
         let (refs, rows, manifest_xxh3) = match m.kind {
             RecordKind::Vqa => vqa_refs(input)?,
-            RecordKind::ActionChunks => chunk_refs(input)?,
+            RecordKind::ActionChunks => chunk_refs(input, opts.dataset.as_deref())?,
             other => {
                 return Err(IngestError::meta(
                     input,
@@ -116,26 +132,29 @@ impl FramesJob {
 
     fn decode_file(&self, v: &VideoFrames, rows: &mut Vec<ImageRecord>, bad: &mut Vec<String>) {
         let path = self.opts.video_root.join(&v.file);
+        let name = v.reference();
         let bad_all = |bad: &mut Vec<String>, reason: &str| {
             bad.extend(
                 v.frames
                     .iter()
-                    .map(|f| format!("{}: frame {f}: {reason}", v.file)),
+                    .map(|f| format!("{name}: frame {f}: {reason}")),
             );
         };
         if !path.is_file() {
-            return bad_all(
-                bad,
-                &format!("no such file under {}", self.opts.video_root.display()),
-            );
+            let root = self.opts.video_root.display();
+            return bad_all(bad, &format!("no such file under {root}"));
         }
-        match decode(&self.opts, &path, &v.frames) {
+        let decoded = match &v.dataset {
+            Some(d) => decode_rows(&self.opts, &path, d, &v.frames),
+            None => decode(&self.opts, &path, &v.frames),
+        };
+        match decoded {
             Err(reason) => bad_all(bad, &reason),
             Ok(decoded) => {
                 for (frame, got) in v.frames.iter().zip(decoded) {
                     match got {
                         Ok(d) => rows.push(ImageRecord {
-                            key: format!("{}#frame={frame}", v.file),
+                            key: format!("{name}#frame={frame}"),
                             file: v.file.clone(),
                             frame_index: *frame,
                             timestamp: d.time,
@@ -143,7 +162,7 @@ impl FramesJob {
                             height: d.height,
                             jpeg: d.jpeg,
                         }),
-                        Err(reason) => bad.push(format!("{}: frame {frame}: {reason}", v.file)),
+                        Err(reason) => bad.push(format!("{name}: frame {frame}: {reason}")),
                     }
                 }
             }
@@ -164,14 +183,22 @@ fn vqa_refs(dir: &Path) -> Result<(Vec<String>, u64, String), IngestError> {
     Ok((refs, ds.shards.len(), ds.manifest_xxh3))
 }
 
-fn chunk_refs(dir: &Path) -> Result<(Vec<String>, u64, String), IngestError> {
+/// The frame references of a chunk dataset's rows from one source: each
+/// source has its own root, so a dataset of several needs `only`.
+fn chunk_refs(dir: &Path, only: Option<&str>) -> Result<(Vec<String>, u64, String), IngestError> {
     let ds = ChunkAttrs::open(dir)?;
     let (h, s) = (ds.attrs.horizon, ds.attrs.slots);
     let mut refs = Vec::new();
+    let mut names = std::collections::BTreeSet::new();
     for rb in ds.shards.iter() {
         let rb = rb?;
         let c = ChunkColumns::new(&rb, h, s).map_err(|e| records::RecordError::column(dir, e))?;
         for i in 0..rb.num_rows() {
+            let name = c.dataset.value(i);
+            names.insert(name.to_string());
+            if only.is_some_and(|o| o != name) {
+                continue;
+            }
             refs.extend(
                 c.video
                     .row(i)
@@ -179,34 +206,63 @@ fn chunk_refs(dir: &Path) -> Result<(Vec<String>, u64, String), IngestError> {
             );
         }
     }
-    Ok((refs, ds.shards.len(), ds.manifest_xxh3))
+    let list = || names.iter().cloned().collect::<Vec<_>>().join(", ");
+    match only {
+        None if names.len() > 1 => Err(IngestError::config(
+            "dataset",
+            format!(
+                "the chunks come from {} sources ({}), each under its own root: pass --dataset \
+                 NAME with that source's --video-root",
+                names.len(),
+                list()
+            ),
+        )),
+        Some(o) if !names.contains(o) => Err(IngestError::config(
+            "dataset",
+            format!("no chunks of dataset {o:?} (datasets: {})", list()),
+        )),
+        _ => Ok((refs, ds.shards.len(), ds.manifest_xxh3)),
+    }
 }
 
-/// Distinct frames per video file, in file and frame order; references that
-/// are not `<file>#frame=<N>` of a plain file (RLDS `file#record`, HDF5
-/// `file#/dataset`, image paths) are counted apart.
+/// Where a reference's frame lives: a video file, or an image dataset of an
+/// HDF5 file (`<file>.hdf5#/observations/images/<cam>`); `None` for what
+/// this stage does not decode (RLDS `file#record`, image paths).
+fn locate(r: &str) -> Option<(String, Option<String>, i64)> {
+    let (loc, n) = r.rsplit_once("#frame=")?;
+    let n = n.parse::<i64>().ok().filter(|&n| n >= 0)?;
+    match loc.split_once('#') {
+        None => Some((loc.to_string(), None, n)),
+        Some((file, ds))
+            if ds.starts_with('/') && (file.ends_with(".hdf5") || file.ends_with(".h5")) =>
+        {
+            Some((file.to_string(), Some(ds.to_string()), n))
+        }
+        Some(_) => None,
+    }
+}
+
+/// Distinct frames per video file (or HDF5 image dataset), in file and
+/// frame order, and the count of distinct references not decoded here.
 fn group(refs: Vec<String>) -> (Vec<VideoFrames>, u64) {
-    let mut by_file: BTreeMap<String, std::collections::BTreeSet<i64>> = BTreeMap::new();
+    type Key = (String, Option<String>);
+    let mut by_file: BTreeMap<Key, std::collections::BTreeSet<i64>> = BTreeMap::new();
     let mut not_video = std::collections::BTreeSet::new();
     for r in refs {
-        match r.rsplit_once("#frame=") {
-            Some((file, n)) if !file.contains('#') => match n.parse::<i64>() {
-                Ok(n) if n >= 0 => {
-                    by_file.entry(file.to_string()).or_default().insert(n);
-                }
-                _ => {
-                    not_video.insert(r);
-                }
-            },
-            _ => {
+        match locate(&r) {
+            Some((file, ds, n)) => {
+                by_file.entry((file, ds)).or_default().insert(n);
+            }
+            None => {
                 not_video.insert(r);
             }
         }
     }
     let videos = by_file
         .into_iter()
-        .map(|(file, f)| VideoFrames {
+        .map(|((file, dataset), f)| VideoFrames {
             file,
+            dataset,
             frames: f.into_iter().collect(),
         })
         .collect();
@@ -285,10 +341,7 @@ fn decode_runs(
         .collect();
     let mut vf = format!("select='{}',showinfo", select.join("+"));
     if opts.max_side > 0 {
-        let s = opts.max_side;
-        vf.push_str(&format!(
-            ",scale='min({s},iw)':'min({s},ih)':force_original_aspect_ratio=decrease"
-        ));
+        vf = format!("{vf},{}", scale_filter(opts.max_side));
     }
     let out = Command::new(&opts.ffmpeg)
         .args(["-hide_banner", "-nostdin", "-nostats", "-v", "info", "-i"])
@@ -307,15 +360,10 @@ fn decode_runs(
         .stdin(Stdio::null())
         .output()
         .map_err(|e| format!("running {}: {e}", opts.ffmpeg.display()))?;
-    let log = String::from_utf8_lossy(&out.stderr);
     if !out.status.success() {
-        let last = log
-            .lines()
-            .rev()
-            .find(|l| !l.trim().is_empty())
-            .unwrap_or_default();
-        return Err(format!("ffmpeg failed ({}): {last}", out.status));
+        return Err(ffmpeg_failure(&out));
     }
+    let log = String::from_utf8_lossy(&out.stderr);
     let rate = frame_rate(&log).ok_or("ffmpeg reported no frame rate")?;
     let times = pts_times(&log);
     let images = split_jpegs(&out.stdout);
@@ -353,6 +401,145 @@ fn decode_runs(
             })
         })
         .collect())
+}
+
+/// Rows `frames` of the image dataset `key` of an HDF5 file, scaled and
+/// re-encoded like video frames. A 4-D (frames, H, W, 3) dataset holds raw
+/// RGB rows; a 2-D (frames, bytes) one holds an encoded image per row,
+/// zero-padded (the image ends at its end-of-image marker, so the
+/// recorder's `compress_len` is not needed). Rows have no presentation
+/// time: `timestamp` is NaN.
+fn decode_rows(
+    opts: &FramesOptions,
+    path: &Path,
+    key: &str,
+    frames: &[i64],
+) -> Result<Vec<Result<Decoded, String>>, String> {
+    let h5 = crate::formats::hdf5::H5::open(path)?;
+    let (shape, _) = h5
+        .shape(key)?
+        .ok_or_else(|| format!("{key} is missing or empty"))?;
+    let raw = match shape.as_slice() {
+        [_, h, w, 3] => Some((*w, *h)),
+        [_, _] => None,
+        other => {
+            return Err(format!(
+                "{key} has shape {other:?}: expected (frames, H, W, 3) or (frames, bytes)"
+            ))
+        }
+    };
+    let read = |f: i64| -> Result<Vec<u8>, String> {
+        let row = h5.read_u8_row(key, usize::try_from(f).map_err(|e| e.to_string())?)?;
+        match raw {
+            Some(_) => Ok(row),
+            None => split_jpegs(&row)
+                .first()
+                .map(|j| j.to_vec())
+                .ok_or_else(|| "the row holds no JPEG image".to_string()),
+        }
+    };
+    let inputs: Vec<Result<Vec<u8>, String>> = frames.iter().map(|&f| read(f)).collect();
+    let good: Vec<&[u8]> = inputs.iter().filter_map(|i| i.as_deref().ok()).collect();
+    let mut encoded = reencode(opts, raw, &good)?.into_iter();
+    Ok(inputs
+        .into_iter()
+        .map(|i| {
+            i.and_then(|_| {
+                let jpeg = encoded
+                    .next()
+                    .ok_or("ffmpeg wrote fewer images than it was given")?;
+                let (width, height) =
+                    jpeg_size(&jpeg).ok_or("ffmpeg wrote an image without a frame header")?;
+                Ok(Decoded {
+                    time: f64::NAN,
+                    width,
+                    height,
+                    jpeg,
+                })
+            })
+        })
+        .collect())
+}
+
+/// `images` (raw RGB frames of `raw` = (width, height), or JPEG files)
+/// through ffmpeg's scaler and MJPEG encoder, one output per input.
+fn reencode(
+    opts: &FramesOptions,
+    raw: Option<(usize, usize)>,
+    images: &[&[u8]],
+) -> Result<Vec<Vec<u8>>, String> {
+    use std::io::Write;
+    if images.is_empty() {
+        return Ok(Vec::new());
+    }
+    let mut cmd = Command::new(&opts.ffmpeg);
+    cmd.args(["-hide_banner", "-nostdin", "-nostats", "-v", "error"]);
+    match raw {
+        Some((w, h)) => {
+            let size = format!("{w}x{h}");
+            cmd.args(["-f", "rawvideo", "-pix_fmt", "rgb24", "-s", &size])
+        }
+        None => cmd.args(["-f", "image2pipe", "-c:v", "mjpeg"]),
+    };
+    cmd.args(["-i", "-"]);
+    if opts.max_side > 0 {
+        cmd.args(["-vf", &scale_filter(opts.max_side)]);
+    }
+    cmd.args([
+        "-fps_mode",
+        "passthrough",
+        "-f",
+        "image2pipe",
+        "-c:v",
+        "mjpeg",
+    ])
+    .args(["-q:v", &opts.quality.to_string(), "-"])
+    .stdin(Stdio::piped())
+    .stdout(Stdio::piped())
+    .stderr(Stdio::piped());
+    let mut child = cmd
+        .spawn()
+        .map_err(|e| format!("running {}: {e}", opts.ffmpeg.display()))?;
+    let mut stdin = child.stdin.take().expect("stdin is piped");
+    let data: Vec<u8> = images.concat();
+    // Written from another thread: ffmpeg's output must be drained while
+    // its input is still being written.
+    let writer = std::thread::spawn(move || stdin.write_all(&data));
+    let out = child
+        .wait_with_output()
+        .map_err(|e| format!("ffmpeg: {e}"))?;
+    let _ = writer.join();
+    if !out.status.success() {
+        return Err(ffmpeg_failure(&out));
+    }
+    let jpegs: Vec<Vec<u8>> = split_jpegs(&out.stdout)
+        .into_iter()
+        .map(<[u8]>::to_vec)
+        .collect();
+    if jpegs.len() != images.len() {
+        return Err(format!(
+            "ffmpeg wrote {} images for {}",
+            jpegs.len(),
+            images.len()
+        ));
+    }
+    Ok(jpegs)
+}
+
+/// The scale filter that fits images into `s` x `s`, aspect kept, never up.
+fn scale_filter(s: u32) -> String {
+    format!("scale='min({s},iw)':'min({s},ih)':force_original_aspect_ratio=decrease")
+}
+
+/// ffmpeg's exit status and last error line.
+fn ffmpeg_failure(out: &std::process::Output) -> String {
+    let log = String::from_utf8_lossy(&out.stderr);
+    let last = log
+        .lines()
+        .rev()
+        .find(|l| !l.trim().is_empty())
+        .unwrap_or_default();
+    format!("ffmpeg failed ({}): {last}", out.status)
 }
 
 /// The input frame rate showinfo reports (`frame_rate: 30/1`).
@@ -436,6 +623,7 @@ impl Job for FramesJob {
             "quality": self.opts.quality,
             "decoder": self.decoder,
             "files_per_unit": self.opts.files_per_unit,
+            "dataset": self.opts.dataset,
             "shards": self.opts.shards,
         })
     }

@@ -3,7 +3,8 @@
 # defaults (local executor, local files):
 #   G1 LeRobot episodes: ingest -> verify -> train a FACT tokenizer (a short
 #   CPU run, to show training) -> tokenize with the shipped checkpoint
-#   (models/fact-g1-L16) -> verify -> its test-episode MSE; VQA ingest + template embodied VQA ->
+#   (models/fact-g1-L16) -> verify -> its test-episode MSE; VQA ingest + template embodied VQA +
+#   multiple-choice reasoning questions (make-eriq) and their frames decoded (frames) ->
 #   curriculum stages 2 and 3 (exact Qwen token counts), stage 2 packed into
 #   token sequences; and the real WX200 ROS 1 bag -> chunks.
 set -euo pipefail

@@ -102,6 +102,13 @@ impl FramesJob {
         let decoder = ffmpeg_version(&opts.ffmpeg)?;
         let m = shards::Manifest::load(input)?;
         let (refs, rows, manifest_xxh3) = match m.kind {
+            RecordKind::Vqa if opts.dataset.is_some() => {
+                return Err(IngestError::config(
+                    "dataset",
+                    "--dataset picks a source of a chunk dataset; a vqa dataset's references \
+                     all resolve under the one --video-root",
+                ))
+            }
             RecordKind::Vqa => vqa_refs(input)?,
             RecordKind::ActionChunks => chunk_refs(input, opts.dataset.as_deref())?,
             other => {

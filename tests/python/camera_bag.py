@@ -69,7 +69,7 @@ def check(dataset: Path, bag: Path):
         for row in t:
             at = first + round(row["timestamp"] * 1e9)
             i = max(int(np.searchsorted(cam, at, side="right")) - 1, 0)
-            want = {"camera": CAMERA, "path": bag.name, "frame_index": i,
+            want = {"camera": CAMERA, "path": f"{bag.name}#{CAMERA}", "frame_index": i,
                     "timestamp": cam[i] * 1e-9}
             (got,) = row["video"]
             assert got["camera"] == want["camera"] and got["path"] == want["path"], (got, want)

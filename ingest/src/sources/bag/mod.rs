@@ -529,8 +529,9 @@ impl BagSource {
         Ok(())
     }
 
-    /// Per camera topic the frames a segment's chunks reference, in the
-    /// recording named as the manifest's inputs name it.
+    /// Per camera topic the frames a segment's chunks reference, as
+    /// `<recording>#<topic>` with the recording named as the manifest's
+    /// inputs name it.
     fn segment_videos(
         &self,
         r: &EpisodeRef,
@@ -550,7 +551,9 @@ impl BagSource {
             .zip(&rec.frames)
             .map(|(topic, frames)| VideoStream {
                 camera: topic.clone(),
-                path: file.clone(),
+                // The recording and the topic, like an HDF5 file and its
+                // image dataset: one string names the frame's stream.
+                path: format!("{file}#{topic}"),
                 time_offset: 0.0,
                 fps: 0.0,
                 recorded: segment_frames(frames, t0, t_end),

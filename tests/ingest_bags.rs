@@ -246,6 +246,30 @@ horizon = 10
         .unwrap();
     assert!(c.status.success(), "{}", text(&c));
     println!("{}", String::from_utf8_lossy(&c.stdout).trim());
+    // The referenced messages decode to the images rosbags reads.
+    let images = t.path().join("images");
+    let ff = ffmpeg();
+    let o = run(&[
+        "frames",
+        "--from",
+        out.to_str().unwrap(),
+        "--video-root",
+        t.path().to_str().unwrap(),
+        "--out",
+        images.to_str().unwrap(),
+        "--ffmpeg",
+        ff.to_str().unwrap(),
+        "--no-progress",
+    ]);
+    assert_eq!(o.status.code(), Some(0), "{}", text(&o));
+    let c = std::process::Command::new(python())
+        .arg(repo().join("tests/python/check_frames.py"))
+        .args([&images, t.path()])
+        .arg("448")
+        .output()
+        .unwrap();
+    assert!(c.status.success(), "{}", text(&c));
+    println!("{}", String::from_utf8_lossy(&c.stdout).trim());
     // A camera topic the recording lacks is named with the topics it has.
     let bad = t.path().join("bad.toml");
     let cfg_text = std::fs::read_to_string(&cfg).unwrap();

@@ -12,12 +12,14 @@ the step's absolute time is the first joint-state log time plus the chunk's
 `timestamp`, since the recording is resampled from its first sample on the
 log-time clock. Nothing here imports the pipeline's code.
 """
+import io
 import json
 import sys
 from pathlib import Path
 
 import numpy as np
 import pyarrow.parquet as pq
+from PIL import Image
 from rosbags.highlevel import AnyReader
 from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.typesys import Stores, get_typestore
@@ -25,6 +27,15 @@ from rosbags.typesys import Stores, get_typestore
 T0 = 1_700_000_000 * 10**9
 JOINTS = "/arm/joint_states"
 CAMERA = "/camera/image_raw/compressed"
+
+
+def jpeg(k):
+    """A 64x48 JPEG whose content moves with k (a real image, Pillow-made)."""
+    y, x = np.mgrid[0:48, 0:64]
+    rgb = np.stack([(x * 4 + k * 5) % 256, (y * 5 + k * 3) % 256, np.full_like(x, (k * 17) % 256)], -1)
+    buf = io.BytesIO()
+    Image.fromarray(rgb.astype(np.uint8)).save(buf, format="JPEG", quality=90)
+    return np.frombuffer(buf.getvalue(), dtype=np.uint8)
 
 
 def write(out: Path):
@@ -46,8 +57,7 @@ def write(out: Path):
         t = T0 + 2 * 10**8 + k * 10**9 // 15 + 3_000_000  # off the joint-state grid
         if t > T0 + 35 * 10**8:
             break
-        m = ts.types[img_t](header=hdr(t), format="jpeg",
-                            data=np.full(64 + k, k, dtype=np.uint8))
+        m = ts.types[img_t](header=hdr(t), format="jpeg", data=jpeg(k))
         msgs.append((t, 1, ts.serialize_cdr(m, img_t)))
     msgs.sort(key=lambda m: m[0])
     with Writer(out / "cam_bag", version=9, storage_plugin=StoragePlugin.MCAP) as w:

@@ -60,6 +60,23 @@ for r in rows:
     by_file.setdefault(r["key"].rsplit("#frame=", 1)[0], []).append(r)
 worst, n = 99.0, 0
 for loc, want in sorted(by_file.items()):
+    if "#" in loc and not loc.split("#", 1)[0].endswith((".hdf5", ".h5")):
+        # An image topic of a recording: message k on the topic is frame k.
+        from rosbags.highlevel import AnyReader
+        file, topic = loc.split("#", 1)
+        need = {r["frame_index"]: r for r in want}
+        with AnyReader([root / file]) as reader:
+            conns = [c for c in reader.connections if c.topic == topic]
+            for k, (c, t, raw) in enumerate(reader.messages(connections=conns)):
+                r = need.pop(k, None)
+                if r is None:
+                    continue
+                msg = reader.deserialize(raw, c.msgtype)
+                ref = Image.open(io.BytesIO(bytes(msg.data)))
+                assert abs(r["timestamp"] - t * 1e-9) < 1e-6, (r["key"], r["timestamp"], t)
+                worst, n = min(worst, compare(r, ref, r["key"])), n + 1
+        assert not need, (loc, sorted(need)[:5])
+        continue
     if "#" in loc:
         # An HDF5 image dataset: row = frame, raw (H, W, 3) or an encoded image.
         import h5py

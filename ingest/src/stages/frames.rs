@@ -28,6 +28,7 @@ use serde::{Deserialize, Serialize};
 use serde_json::{json, Value};
 use shards::{InputFile, RecordKind, ShardLimits};
 
+use crate::formats::ros::{self, Decoder};
 use crate::IngestError;
 
 /// Bad references listed in the manifest (all are counted).
@@ -147,12 +148,13 @@ impl FramesJob {
                     .map(|f| format!("{name}: frame {f}: {reason}")),
             );
         };
-        if !path.is_file() {
+        if !path.exists() {
             let root = self.opts.video_root.display();
             return bad_all(bad, &format!("no such file under {root}"));
         }
         let decoded = match &v.dataset {
-            Some(d) => decode_rows(&self.opts, &path, d, &v.frames),
+            Some(d) if is_hdf5(&v.file) => decode_rows(&self.opts, &path, d, &v.frames),
+            Some(topic) => decode_messages(&self.opts, &path, topic, &v.frames),
             None => decode(&self.opts, &path, &v.frames),
         };
         match decoded {
@@ -232,21 +234,24 @@ fn chunk_refs(dir: &Path, only: Option<&str>) -> Result<(Vec<String>, u64, Strin
     }
 }
 
-/// Where a reference's frame lives: a video file, or an image dataset of an
-/// HDF5 file (`<file>.hdf5#/observations/images/<cam>`); `None` for what
-/// this stage does not decode (RLDS `file#record`, image paths).
+/// Where a reference's frame lives: a video file, an image dataset of an
+/// HDF5 file (`<file>.hdf5#/observations/images/<cam>`) or an image topic
+/// of a recording (`<recording>#/<topic>`); `None` for what this stage does
+/// not decode (RLDS `file#record` references).
 fn locate(r: &str) -> Option<(String, Option<String>, i64)> {
     let (loc, n) = r.rsplit_once("#frame=")?;
     let n = n.parse::<i64>().ok().filter(|&n| n >= 0)?;
     match loc.split_once('#') {
         None => Some((loc.to_string(), None, n)),
-        Some((file, ds))
-            if ds.starts_with('/') && (file.ends_with(".hdf5") || file.ends_with(".h5")) =>
-        {
-            Some((file.to_string(), Some(ds.to_string()), n))
+        Some((file, inner)) if inner.starts_with('/') => {
+            Some((file.to_string(), Some(inner.to_string()), n))
         }
         Some(_) => None,
     }
+}
+
+fn is_hdf5(file: &str) -> bool {
+    file.ends_with(".hdf5") || file.ends_with(".h5")
 }
 
 /// Distinct frames per video file (or HDF5 image dataset), in file and
@@ -410,12 +415,126 @@ fn decode_runs(
         .collect())
 }
 
-/// Rows `frames` of the image dataset `key` of an HDF5 file, scaled and
-/// re-encoded like video frames. A 4-D (frames, H, W, 3) dataset holds raw
-/// RGB rows; a 2-D (frames, bytes) one holds an encoded image per row,
-/// zero-padded (the image ends at its end-of-image marker, so the
-/// recorder's `compress_len` is not needed). Rows have no presentation
-/// time: `timestamp` is NaN.
+/// A still image to re-encode: its bytes and how ffmpeg is to read them.
+#[derive(Debug, Clone, PartialEq)]
+enum Still {
+    Jpeg(Vec<u8>),
+    Png(Vec<u8>),
+    /// Raw pixels of one frame, in an ffmpeg pixel format.
+    Raw {
+        pix_fmt: &'static str,
+        width: usize,
+        height: usize,
+        bytes: Vec<u8>,
+    },
+}
+
+impl Still {
+    /// An encoded image, told by its magic bytes (padding after it is
+    /// ignored: decoders stop at its end).
+    fn encoded(bytes: &[u8]) -> Result<Still, String> {
+        if bytes.starts_with(&[0xFF, 0xD8]) {
+            let jpeg = split_jpegs(bytes).first().map(|j| j.to_vec());
+            return jpeg
+                .map(Still::Jpeg)
+                .ok_or_else(|| "a JPEG without its end".into());
+        }
+        if bytes.starts_with(b"\x89PNG\r\n\x1a\n") {
+            return Ok(Still::Png(bytes.to_vec()));
+        }
+        Err("not a JPEG or PNG image".into())
+    }
+
+    /// ffmpeg's input options for a run of stills of this kind.
+    fn input_args(&self) -> Vec<String> {
+        let v = |a: &[&str]| a.iter().map(|s| s.to_string()).collect();
+        match self {
+            Still::Jpeg(_) => v(&["-f", "image2pipe", "-c:v", "mjpeg"]),
+            Still::Png(_) => v(&["-f", "image2pipe", "-c:v", "png"]),
+            Still::Raw {
+                pix_fmt,
+                width,
+                height,
+                ..
+            } => v(&[
+                "-f",
+                "rawvideo",
+                "-pix_fmt",
+                pix_fmt,
+                "-s",
+                &format!("{width}x{height}"),
+            ]),
+        }
+    }
+
+    fn bytes(&self) -> &[u8] {
+        match self {
+            Still::Jpeg(b) | Still::Png(b) | Still::Raw { bytes: b, .. } => b,
+        }
+    }
+}
+
+/// Re-encodes every still, each run of one kind and size through one
+/// ffmpeg process; `time` is kept per still.
+fn encode_stills(
+    opts: &FramesOptions,
+    stills: Vec<Result<(f64, Still), String>>,
+) -> Vec<Result<Decoded, String>> {
+    let mut out: Vec<Result<Decoded, String>> = stills
+        .iter()
+        .map(|s| match s {
+            Ok(_) => Err("not encoded".into()),
+            Err(e) => Err(e.clone()),
+        })
+        .collect();
+    let mut runs: Vec<Vec<usize>> = Vec::new();
+    for (k, s) in stills.iter().enumerate() {
+        let Ok((_, still)) = s else { continue };
+        let args = still.input_args();
+        match runs
+            .iter_mut()
+            .find(|r| matches!(&stills[r[0]], Ok((_, f)) if f.input_args() == args))
+        {
+            Some(r) => r.push(k),
+            None => runs.push(vec![k]),
+        }
+    }
+    for run in runs {
+        let first = match &stills[run[0]] {
+            Ok((_, s)) => s,
+            Err(_) => continue,
+        };
+        let bytes: Vec<&[u8]> = run
+            .iter()
+            .filter_map(|&k| stills[k].as_ref().ok().map(|(_, s)| s.bytes()))
+            .collect();
+        let encoded = reencode(opts, &first.input_args(), &bytes);
+        for (i, &k) in run.iter().enumerate() {
+            let time = stills[k].as_ref().map_or(f64::NAN, |(t, _)| *t);
+            out[k] = match &encoded {
+                Err(e) => Err(e.clone()),
+                Ok(jpegs) => {
+                    let jpeg = jpegs[i].clone();
+                    jpeg_size(&jpeg)
+                        .ok_or_else(|| "ffmpeg wrote an image without a frame header".to_string())
+                        .map(|(width, height)| Decoded {
+                            time,
+                            width,
+                            height,
+                            jpeg,
+                        })
+                }
+            };
+        }
+    }
+    out
+}
+
+/// Rows `frames` of the image dataset `key` of an HDF5 file. A 4-D
+/// (frames, H, W, 3) dataset holds raw RGB rows; a 2-D (frames, bytes) one
+/// an encoded image per row, zero-padded (the image ends at its end
+/// marker, so the recorder's `compress_len` is not needed). Rows have no
+/// presentation time: `timestamp` is NaN.
 fn decode_rows(
     opts: &FramesOptions,
     path: &Path,
@@ -435,44 +554,122 @@ fn decode_rows(
             ))
         }
     };
-    let read = |f: i64| -> Result<Vec<u8>, String> {
+    let read = |f: i64| -> Result<(f64, Still), String> {
         let row = h5.read_u8_row(key, usize::try_from(f).map_err(|e| e.to_string())?)?;
-        match raw {
-            Some(_) => Ok(row),
-            None => split_jpegs(&row)
-                .first()
-                .map(|j| j.to_vec())
-                .ok_or_else(|| "the row holds no JPEG image".to_string()),
-        }
+        let still = match raw {
+            Some((width, height)) => Still::Raw {
+                pix_fmt: "rgb24",
+                width,
+                height,
+                bytes: row,
+            },
+            None => Still::encoded(&row)?,
+        };
+        Ok((f64::NAN, still))
     };
-    let inputs: Vec<Result<Vec<u8>, String>> = frames.iter().map(|&f| read(f)).collect();
-    let good: Vec<&[u8]> = inputs.iter().filter_map(|i| i.as_deref().ok()).collect();
-    let mut encoded = reencode(opts, raw, &good)?.into_iter();
-    Ok(inputs
-        .into_iter()
-        .map(|i| {
-            i.and_then(|_| {
-                let jpeg = encoded
-                    .next()
-                    .ok_or("ffmpeg wrote fewer images than it was given")?;
-                let (width, height) =
-                    jpeg_size(&jpeg).ok_or("ffmpeg wrote an image without a frame header")?;
-                Ok(Decoded {
-                    time: f64::NAN,
-                    width,
-                    height,
-                    jpeg,
-                })
-            })
-        })
-        .collect())
+    Ok(encode_stills(
+        opts,
+        frames.iter().map(|&f| read(f)).collect(),
+    ))
 }
 
-/// `images` (raw RGB frames of `raw` = (width, height), or JPEG files)
-/// through ffmpeg's scaler and MJPEG encoder, one output per input.
+/// Messages `frames` (indices on the topic) of an image topic of a
+/// recording: `sensor_msgs/CompressedImage` (JPEG or PNG) or raw
+/// `sensor_msgs/Image` (`rgb8`, `bgr8`, `mono8`). `timestamp` is the
+/// message's log time.
+fn decode_messages(
+    opts: &FramesOptions,
+    path: &Path,
+    topic: &str,
+    frames: &[i64],
+) -> Result<Vec<Result<Decoded, String>>, String> {
+    let bag = ros::open_bag(path).map_err(|e| e.to_string())?;
+    let conn = bag
+        .connections()
+        .iter()
+        .find(|c| c.topic == topic)
+        .ok_or_else(|| format!("topic {topic} is not in the recording"))?;
+    let decoder = Decoder::new(conn, path, None).map_err(|e| e.to_string())?;
+    let last = frames.last().copied().unwrap_or(-1);
+    let mut found: BTreeMap<i64, Result<(f64, Still), String>> = BTreeMap::new();
+    for msg in bag.messages(&[conn.id]).map_err(|e| e.to_string())? {
+        let msg = msg.map_err(|e| e.to_string())?;
+        let i = msg.index as i64;
+        if i > last {
+            break;
+        }
+        if frames.binary_search(&i).is_ok() {
+            let still = decoder
+                .decode(&msg)
+                .map_err(|e| e.to_string())
+                .and_then(|v| image_message(&v));
+            found.insert(i, still.map(|s| (msg.log_time as f64 * 1e-9, s)));
+        }
+    }
+    let stills = frames
+        .iter()
+        .map(|f| {
+            found
+                .remove(f)
+                .unwrap_or_else(|| Err("past the topic's last message".into()))
+        })
+        .collect();
+    Ok(encode_stills(opts, stills))
+}
+
+/// The picture of a decoded image message.
+fn image_message(v: &ros::Value) -> Result<Still, String> {
+    let data = match v.field("data") {
+        Some(ros::Value::U8s(d)) => d,
+        _ => return Err("the message has no uint8[] `data`".into()),
+    };
+    if v.field("format").is_some() {
+        return Still::encoded(data);
+    }
+    let num = |f: &str| v.field(f).and_then(|x| x.as_f64()).map(|x| x as usize);
+    let (width, height) = match (num("width"), num("height")) {
+        (Some(w), Some(h)) => (w, h),
+        _ => return Err("neither a CompressedImage nor an Image message".into()),
+    };
+    let encoding = v
+        .field("encoding")
+        .and_then(|e| e.as_str())
+        .unwrap_or_default();
+    let (pix_fmt, channels) = match encoding {
+        "rgb8" => ("rgb24", 3),
+        "bgr8" => ("bgr24", 3),
+        "mono8" => ("gray", 1),
+        other => {
+            return Err(format!(
+                "image encoding {other:?} is not supported (rgb8, bgr8, mono8)"
+            ))
+        }
+    };
+    let row = width * channels;
+    let step = num("step").unwrap_or(row);
+    if step < row || data.len() < step * height {
+        return Err(format!(
+            "{} bytes of data for {height} rows of step {step}",
+            data.len()
+        ));
+    }
+    let bytes = (0..height)
+        .flat_map(|y| &data[y * step..y * step + row])
+        .copied()
+        .collect();
+    Ok(Still::Raw {
+        pix_fmt,
+        width,
+        height,
+        bytes,
+    })
+}
+
+/// `images` (read as `input` says: ffmpeg's options before `-i`) through
+/// ffmpeg's scaler and MJPEG encoder, one output per input.
 fn reencode(
     opts: &FramesOptions,
-    raw: Option<(usize, usize)>,
+    input: &[String],
     images: &[&[u8]],
 ) -> Result<Vec<Vec<u8>>, String> {
     use std::io::Write;
@@ -481,13 +678,7 @@ fn reencode(
     }
     let mut cmd = Command::new(&opts.ffmpeg);
     cmd.args(["-hide_banner", "-nostdin", "-nostats", "-v", "error"]);
-    match raw {
-        Some((w, h)) => {
-            let size = format!("{w}x{h}");
-            cmd.args(["-f", "rawvideo", "-pix_fmt", "rgb24", "-s", &size])
-        }
-        None => cmd.args(["-f", "image2pipe", "-c:v", "mjpeg"]),
-    };
+    cmd.args(input);
     cmd.args(["-i", "-"]);
     if opts.max_side > 0 {
         cmd.args(["-vf", &scale_filter(opts.max_side)]);

@@ -248,8 +248,9 @@ impl ShardWriter {
             offset += take;
             if self.queue.filling_rows == rg || take == to_shard_end {
                 self.seal_row_group();
-                let at_shard_end = shard_rows + self.queue.ready_rows >= self.limits.max_rows;
-                if self.queue.ready.len() >= self.batch || take == to_shard_end || at_shard_end {
+                // A row group that ends the shard is appended now, so the
+                // next one is planned against the next shard.
+                if self.queue.ready.len() >= self.batch || take == to_shard_end {
                     self.flush_ready()?;
                 }
             }

@@ -355,20 +355,11 @@ fn decode_runs(
     if opts.max_side > 0 {
         vf = format!("{vf},{}", scale_filter(opts.max_side));
     }
-    let out = Command::new(&opts.ffmpeg)
-        .args(["-hide_banner", "-nostdin", "-nostats", "-v", "info", "-i"])
+    let mut cmd = Command::new(&opts.ffmpeg);
+    cmd.args(["-hide_banner", "-nostdin", "-nostats", "-v", "info", "-i"])
         .arg(path)
-        .args([
-            "-vf",
-            &vf,
-            "-fps_mode",
-            "passthrough",
-            "-f",
-            "image2pipe",
-            "-c:v",
-            "mjpeg",
-        ])
-        .args(["-q:v", &opts.quality.to_string(), "-"])
+        .args(["-vf", &vf]);
+    let out = mjpeg_to_stdout(&mut cmd, opts)
         .stdin(Stdio::null())
         .output()
         .map_err(|e| format!("running {}: {e}", opts.ffmpeg.display()))?;
@@ -403,14 +394,7 @@ fn decode_runs(
                     "decoded at {t} s, expected {expected} s (variable frame rate?)"
                 ));
             }
-            let (width, height) =
-                jpeg_size(jpeg).ok_or("ffmpeg wrote an image without a frame header")?;
-            Ok(Decoded {
-                time: *t,
-                width,
-                height,
-                jpeg: jpeg.to_vec(),
-            })
+            decoded(jpeg.to_vec(), *t)
         })
         .collect())
 }
@@ -487,43 +471,24 @@ fn encode_stills(
             Err(e) => Err(e.clone()),
         })
         .collect();
-    let mut runs: Vec<Vec<usize>> = Vec::new();
+    // Stills read the same way (kind and size) share one ffmpeg run.
+    let mut runs: BTreeMap<Vec<String>, Vec<usize>> = BTreeMap::new();
     for (k, s) in stills.iter().enumerate() {
-        let Ok((_, still)) = s else { continue };
-        let args = still.input_args();
-        match runs
-            .iter_mut()
-            .find(|r| matches!(&stills[r[0]], Ok((_, f)) if f.input_args() == args))
-        {
-            Some(r) => r.push(k),
-            None => runs.push(vec![k]),
+        if let Ok((_, still)) = s {
+            runs.entry(still.input_args()).or_default().push(k);
         }
     }
-    for run in runs {
-        let first = match &stills[run[0]] {
-            Ok((_, s)) => s,
-            Err(_) => continue,
-        };
+    for (input, run) in &runs {
         let bytes: Vec<&[u8]> = run
             .iter()
             .filter_map(|&k| stills[k].as_ref().ok().map(|(_, s)| s.bytes()))
             .collect();
-        let encoded = reencode(opts, &first.input_args(), &bytes);
+        let encoded = reencode(opts, input, &bytes);
         for (i, &k) in run.iter().enumerate() {
             let time = stills[k].as_ref().map_or(f64::NAN, |(t, _)| *t);
             out[k] = match &encoded {
                 Err(e) => Err(e.clone()),
-                Ok(jpegs) => {
-                    let jpeg = jpegs[i].clone();
-                    jpeg_size(&jpeg)
-                        .ok_or_else(|| "ffmpeg wrote an image without a frame header".to_string())
-                        .map(|(width, height)| Decoded {
-                            time,
-                            width,
-                            height,
-                            jpeg,
-                        })
-                }
+                Ok(jpegs) => decoded(jpegs[i].clone(), time),
             };
         }
     }
@@ -683,18 +648,10 @@ fn reencode(
     if opts.max_side > 0 {
         cmd.args(["-vf", &scale_filter(opts.max_side)]);
     }
-    cmd.args([
-        "-fps_mode",
-        "passthrough",
-        "-f",
-        "image2pipe",
-        "-c:v",
-        "mjpeg",
-    ])
-    .args(["-q:v", &opts.quality.to_string(), "-"])
-    .stdin(Stdio::piped())
-    .stdout(Stdio::piped())
-    .stderr(Stdio::piped());
+    mjpeg_to_stdout(&mut cmd, opts)
+        .stdin(Stdio::piped())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped());
     let mut child = cmd
         .spawn()
         .map_err(|e| format!("running {}: {e}", opts.ffmpeg.display()))?;
@@ -722,6 +679,31 @@ fn reencode(
         ));
     }
     Ok(jpegs)
+}
+
+/// The output side every ffmpeg run shares: each frame as it comes, MJPEG
+/// at the configured quality, to stdout.
+fn mjpeg_to_stdout<'a>(cmd: &'a mut Command, opts: &FramesOptions) -> &'a mut Command {
+    cmd.args([
+        "-fps_mode",
+        "passthrough",
+        "-f",
+        "image2pipe",
+        "-c:v",
+        "mjpeg",
+    ])
+    .args(["-q:v", &opts.quality.to_string(), "-"])
+}
+
+/// A re-encoded image with its size read from its frame header.
+fn decoded(jpeg: Vec<u8>, time: f64) -> Result<Decoded, String> {
+    let (width, height) = jpeg_size(&jpeg).ok_or("ffmpeg wrote an image without a frame header")?;
+    Ok(Decoded {
+        time,
+        width,
+        height,
+        jpeg,
+    })
 }
 
 /// The scale filter that fits images into `s` x `s`, aspect kept, never up.

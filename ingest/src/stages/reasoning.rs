@@ -182,9 +182,17 @@ struct Draft {
     answer: Answer,
     /// Chunk positions whose frames are shown.
     at: Vec<usize>,
-    /// Image options: another camera and the chunk positions of its frames
-    /// offered (the correct one first), shown after `at`'s frames.
-    views: Option<(String, Vec<usize>)>,
+    /// Image options: shown after `at`'s frames.
+    views: Option<Views>,
+}
+
+/// The frames of another camera offered as options (dual-view matching).
+struct Views {
+    /// The camera of `at`'s frame, and the one the options come from.
+    main: String,
+    other: String,
+    /// Chunk positions of the options, the correct one first.
+    at: Vec<usize>,
 }
 
 /// Option labels of image options (the first image is the reference).
@@ -244,6 +252,15 @@ impl<'a> Gen<'a> {
 
     /// The correct option's position among `n`: block by block a seeded
     /// permutation of `0..n`, so every letter is correct equally often.
+    /// `options` (correct one first) with the correct one moved to its
+    /// balanced position, and that position.
+    fn placed<T>(&mut self, subtask: &'static str, mut options: Vec<T>) -> (Vec<T>, usize) {
+        let pos = self.place(subtask, options.len());
+        let right = options.remove(0);
+        options.insert(pos, right);
+        (options, pos)
+    }
+
     fn place(&mut self, subtask: &'static str, n: usize) -> usize {
         let c = self.counters.entry((subtask, n)).or_default();
         let (block, k) = (*c / n as u64, *c % n as u64);
@@ -420,7 +437,11 @@ impl<'a> Gen<'a> {
                 options: Vec::new(),
                 answer: Answer::Placed,
                 at: vec![s],
-                views: Some((b.clone(), picked)),
+                views: Some(Views {
+                    main: a.clone(),
+                    other: b.clone(),
+                    at: picked,
+                }),
             });
         }
     }
@@ -457,28 +478,18 @@ impl Gen<'_> {
                     longest: None,
                 };
             }
-            (Answer::Placed, Some((camera, mut views))) => {
-                let pos = self.place(d.subtask, views.len());
-                let right = views.remove(0);
-                views.insert(pos, right);
-                let first = ep.chunks[at[0]].cameras.first().cloned();
-                let main = ep.camera.map(str::to_string).or(first);
-                cameras = std::iter::once(main.unwrap_or_default())
-                    .chain(views.iter().map(|_| camera.clone()))
+            (Answer::Placed, Some(v)) => {
+                let (views, pos) = self.placed(d.subtask, v.at);
+                cameras = std::iter::once(v.main)
+                    .chain(views.iter().map(|_| v.other.clone()))
                     .collect();
-                images.extend(views.iter().filter_map(|&i| ep.frame(i, Some(&camera))));
+                images.extend(views.iter().filter_map(|&i| ep.frame(i, Some(&v.other))));
                 at.extend(views.iter().copied());
-                let labels = IMAGE_LABELS[..cameras.len() - 1].iter();
+                let labels = IMAGE_LABELS[..views.len()].iter();
                 (labels.map(|s| s.to_string()).collect(), pos)
             }
             (Answer::Fixed(i), _) => (d.options, i),
-            (Answer::Placed, None) => {
-                let mut o = d.options;
-                let pos = self.place(d.subtask, o.len());
-                let right = o.remove(0);
-                o.insert(pos, right);
-                (o, pos)
-            }
+            (Answer::Placed, None) => self.placed(d.subtask, d.options),
         };
         let tags = "<image>\n".repeat(images.len());
         let listed: String = options

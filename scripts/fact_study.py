@@ -143,6 +143,15 @@ RUNS.update({
 })
 
 
+# Regularization: the 20k curve overfits (validation rises while the training
+# loss falls), so the 6,000-step schedule with stronger decoupled weight decay.
+RUNS.update({
+    "long-s3-flat-wd0.1": ("long-s3-flat with weight decay 0.1 (was 0.01)",
+                           {**S3, **LONG, "model.query_from_chunk": True,
+                            "train.weight_decay": 0.1}),
+})
+
+
 def set_dotted(cfg, key, value):
     *path, last = key.split(".")
     d = cfg

@@ -105,6 +105,32 @@ pub struct EriqArgs {
     /// Camera whose frames are shown (default: each chunk's first).
     #[arg(long)]
     camera: Option<String>,
+    /// DATASET=ROOT: the AgiBot World root whose parameters/ calibrate the
+    /// cameras of chunk dataset DATASET (a source name); adds trajectory
+    /// questions for its episodes. Repeatable.
+    #[arg(long = "camera-params", value_parser = dataset_root)]
+    camera_params: Vec<(String, PathBuf)>,
+    /// WIDTHxHEIGHT of the calibrated camera's images (AgiBot World's color
+    /// cameras: 640x480); trajectory points are pixels of this grid, so
+    /// frames extracted smaller must scale them.
+    #[arg(long, default_value = "640x480", value_parser = image_size)]
+    image_size: (u32, u32),
+}
+
+fn image_size(s: &str) -> Result<(u32, u32), String> {
+    let bad = || format!("expected WIDTHxHEIGHT, got {s:?}");
+    let (w, h) = s.split_once('x').ok_or_else(bad)?;
+    match (w.parse(), h.parse()) {
+        (Ok(w), Ok(h)) if w > 0 && h > 0 => Ok((w, h)),
+        _ => Err(bad()),
+    }
+}
+
+fn dataset_root(s: &str) -> Result<(String, PathBuf), String> {
+    match s.split_once('=') {
+        Some((d, r)) if !d.is_empty() && !r.is_empty() => Ok((d.to_string(), r.into())),
+        _ => Err(format!("expected DATASET=ROOT, got {s:?}")),
+    }
 }
 
 pub fn cmd_make_eriq(a: &EriqArgs) -> Result<ExitCode> {
@@ -117,6 +143,8 @@ pub fn cmd_make_eriq(a: &EriqArgs) -> Result<ExitCode> {
             eval_fraction: a.eval_fraction,
             frames: a.frames,
             camera: a.camera.clone(),
+            camera_params: a.camera_params.clone(),
+            image_size: a.image_size,
             ..Default::default()
         },
     )?;

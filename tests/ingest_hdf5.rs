@@ -256,6 +256,10 @@ fn agibot_fixture_ingests_subtasks_held_commands_and_provenance() {
     assert!(
         inputs.contains(&"agibot_sparse/parameters/327/648641/camera/head_intrinsic_params.json")
     );
+    // Beta ships them one folder deeper.
+    assert!(inputs.contains(
+        &"agibot_beta/parameters/327/651217/parameters/camera/head_extrinsic_params_aligned.json"
+    ));
     assert!(inputs.contains(&"agibot_sparse/task_info/task_327.json"));
     assert!(inputs.contains(&"agibot_hands/task_info/task_351.json"));
     assert!(inputs.contains(&"agibot_beta/proprio_stats/327/651217/proprio_stats.h5"));
@@ -1067,6 +1071,84 @@ fn agibot_segments_become_multiple_choice_questions_true_to_the_annotations() {
     ]);
     assert!(!o.status.success());
     assert!(text(&o).contains("head_color"), "{}", text(&o));
+}
+
+#[test]
+fn agibot_calibration_gives_trajectory_questions_equal_to_opencv() {
+    let t = tempfile::tempdir().unwrap();
+    let cfg = config_from(t.path(), "agibot-fixture.toml", &[]);
+    let chunks = t.path().join("chunks");
+    let o = ingest(&cfg, &chunks, &[]);
+    assert!(o.status.success(), "{}", text(&o));
+    // Beta's nested parameters/camera with one head pose per frame, and the
+    // flat camera/ folder with one pose (tests/fixtures/README.md).
+    let roots: Vec<String> = [
+        ("agibot_beta", "agibot-beta"),
+        ("agibot_aligned", "agibot-aligned"),
+        ("agibot_sparse", "agibot-sparse"),
+    ]
+    .iter()
+    .map(|(d, r)| format!("{d}={}", fixtures().join(r).display()))
+    .collect();
+    let make = |out: &Path, roots: &[String]| {
+        let mut args = vec![
+            "make-eriq".to_string(),
+            "--chunks".into(),
+            chunks.display().to_string(),
+            "--out".into(),
+            out.display().to_string(),
+            "--camera".into(),
+            "head_color".into(),
+            "--eval-fraction".into(),
+            "0.9".into(),
+        ];
+        for r in roots {
+            args.extend(["--camera-params".to_string(), r.clone()]);
+        }
+        run(&args.iter().map(String::as_str).collect::<Vec<_>>())
+    };
+    let out = t.path().join("mc");
+    let o = make(&out, &roots);
+    assert!(o.status.success(), "{}", text(&o));
+    let c = std::process::Command::new(python())
+        .arg(repo().join("tests/python/check_eriq_gen.py"))
+        .args([&chunks, &out])
+        .arg("head_color")
+        .args(&roots)
+        .output()
+        .unwrap();
+    assert!(c.status.success(), "{}", text(&c));
+    let counts: serde_json::Value = serde_json::from_slice(&c.stdout).unwrap();
+    let held = counts["eval"]["QA_TRAJ_UNDERSTANDING"].as_u64().unwrap_or(0);
+    assert!(held >= 6, "{held} trajectory questions checked: {counts}");
+    // A dataset the chunks do not have is named with the ones they have.
+    let o = make(&t.path().join("bad"), &["nosuch=/x".into()]);
+    assert!(!o.status.success());
+    assert!(text(&o).contains("agibot_beta"), "{}", text(&o));
+    // A broken calibration file fails by name and entry.
+    // (A root with only this episode's files: the others have none and
+    // are not asked about.)
+    let broken = t.path().join("broken");
+    let cam = "parameters/327/648640/camera";
+    std::fs::create_dir_all(broken.join(cam)).unwrap();
+    std::fs::copy(
+        fixtures().join("agibot-sparse").join(cam).join("head_intrinsic_params.json"),
+        broken.join(cam).join("head_intrinsic_params.json"),
+    )
+    .unwrap();
+    let ext = broken.join(cam).join("head_extrinsic_params_aligned.json");
+    std::fs::write(&ext, r#"{"extrinsic": {"rotation_matrix": [[1, 0, 0]], "translation_vector": [0, 0, 0]}}"#)
+        .unwrap();
+    let o = make(
+        &t.path().join("bad2"),
+        &[format!("agibot_sparse={}", broken.display())],
+    );
+    assert!(!o.status.success());
+    let e = text(&o);
+    assert!(
+        e.contains("head_extrinsic_params_aligned.json") && e.contains("extrinsic entry 0: rotation_matrix"),
+        "{e}"
+    );
 }
 
 #[test]

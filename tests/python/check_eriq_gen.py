@@ -1,6 +1,6 @@
 """Independent check of `pipeline make-eriq` output against its chunk dataset.
 
-Usage: check_eriq_gen.py CHUNKS OUT [CAMERA]
+Usage: check_eriq_gen.py CHUNKS OUT [CAMERA [DATASET=ROOT ...]]
 
 Reads the chunks with pyarrow, rebuilds each episode's sub-task segments
 (runs of one non-empty `subtask`), and checks every held-out ERIQ question
@@ -12,8 +12,13 @@ last chunk), options are distinct real annotations. Training records
 (vqa shards) and held-out episodes are disjoint, the held-out set follows
 the split rule xxh3_64("dataset/episode") >> 11 / 2^53 < fraction (else
 the lowest one), and the
-correct letters are balanced per sub-task and option count. Prints the
-counts as JSON. Nothing here imports the pipeline's code.
+correct letters are balanced per sub-task and option count. Trajectory
+questions (datasets given as DATASET=ROOT, AgiBot World roots): the correct
+option is OpenCV's projectPoints of the HDF5 file's own state/end/position
+at the frames the record names, with the episode's camera parameter files
+(the projection AgiBot World's tools use: rvec = Rodrigues(R^T),
+tvec = -R^T t). Prints the counts as JSON. Nothing here imports the
+pipeline's code.
 """
 import collections
 import json
@@ -22,6 +27,8 @@ from pathlib import Path
 
 import pyarrow.parquet as pq
 import xxhash
+
+IMAGE_SIZE = (640, 480)  # make-eriq's default --image-size
 
 LETTERS = "ABCD"
 
@@ -62,7 +69,55 @@ def frame_ref(row, camera):
     return f"{v['path']}#frame={v['frame_index']}"
 
 
-def check_question(q, rows, texts, camera):
+def parse_path(option):
+    pts = option.strip("[]()").split("), (")
+    return [tuple(int(c) for c in p.split(", ")) for p in pts]
+
+
+def camera_files(root, video):
+    _, task, ep, _, file = video.split("/")
+    cam = file[: -len(".mp4")].removesuffix("_color")
+    for d in [root / f"parameters/{task}/{ep}/parameters/camera", root / f"parameters/{task}/{ep}/camera"]:
+        if (d / f"{cam}_intrinsic_params.json").exists():
+            return (d / f"{cam}_intrinsic_params.json", d / f"{cam}_extrinsic_params_aligned.json",
+                    root / f"proprio_stats/{task}/{ep}/proprio_stats.h5")
+    raise AssertionError(f"no parameters for {video}")
+
+
+def check_trajectory(q, rows, at, opts, roots, horizon):
+    import cv2
+    import h5py
+    import numpy as np
+    tr = q["source"]["trajectory"]
+    f0 = rows[at[0]]["start_frame"]
+    assert len(at) == 1 and tr["frames"] == [f0 + j * (horizon // 4) for j in range(5)], q["id"]
+    video = next(v["path"] for v in rows[at[0]]["video"] if v["camera"] == tr["camera"])
+    kf, ef, h5 = camera_files(Path(roots[q["source"]["dataset"]]), video)
+    k = json.loads(kf.read_text())["intrinsic"]
+    K = np.array([[k["fx"], 0, k.get("ppx", k.get("cx"))], [0, k["fy"], k.get("ppy", k.get("cy"))], [0, 0, 1]])
+    dist = np.array([k.get(n, 0.0) for n in ["k1", "k2", "p1", "p2", "k3"]])
+    e = json.loads(ef.read_text())
+    e = e[f0] if isinstance(e, list) else e
+    e = e.get("extrinsic", e)
+    R, t = np.array(e["rotation_matrix"]), np.array(e["translation_vector"])
+    with h5py.File(h5, "r") as f:
+        pos = f["state/end/position"][:][tr["frames"], ["left", "right"].index(tr["arm"])]
+    rvec, _ = cv2.Rodrigues(R.T)
+    want, _ = cv2.projectPoints(pos.reshape(-1, 1, 3).astype(np.float64), rvec, -R.T @ t, K, dist)
+    want = want.reshape(-1, 2)
+    paths = [np.array(parse_path(o), float) for o in opts]
+    gt = paths[LETTERS.index(q["gt_answer"])]
+    assert np.abs(gt - want).max() <= 1.0, (q["id"], gt.tolist(), want.tolist())
+    assert np.hypot(*(gt - gt[0]).T).max() >= 14, q["id"]
+    w, h = IMAGE_SIZE
+    for i, p in enumerate(paths):
+        assert p.shape == (5, 2) and np.abs(p[0] - gt[0]).max() <= 1, (q["id"], i)
+        assert ((p >= 0) & (p < [w, h])).all(), (q["id"], i)
+        for o in paths[:i]:
+            assert np.hypot(*(p - o).T).mean() >= 9, (q["id"], i)
+
+
+def check_question(q, rows, texts, camera, roots, horizon):
     sub = q["id"].split(":")[0]
     at = [next(i for i, r in enumerate(rows) if r["start_frame"] == f) for f in q["source"]["start_frames"]]
     cams = q["source"].get("cameras", [camera] * len(at))
@@ -108,6 +163,9 @@ def check_question(q, rows, texts, camera):
         assert opts == [f"the {n} image" for n in ["2nd", "3rd", "4th", "5th"][: len(opts)]], q["id"]
         assert at[1 + LETTERS.index(q["gt_answer"])] == at[0], q["id"]
         assert all(abs(a - at[0]) >= len(rows) // 8 for a in at[1:] if a != at[0]), q["id"]
+    elif sub == "QA_TRAJ_UNDERSTANDING":
+        assert 2 <= len(opts) <= 4 and len(set(opts)) == len(opts), q["id"]
+        check_trajectory(q, rows, at, opts, roots, horizon)
     else:
         raise AssertionError(f"unknown sub-task {sub}")
     return sub, len(opts)
@@ -116,6 +174,8 @@ def check_question(q, rows, texts, camera):
 def main():
     chunks, out = Path(sys.argv[1]), Path(sys.argv[2])
     camera = sys.argv[3] if len(sys.argv) > 3 else None
+    roots = dict(a.split("=", 1) for a in sys.argv[4:])
+    horizon = json.loads((chunks / "manifest.json").read_text())["attrs"]["horizon"]
     eps = episodes(chunks)
     texts = {r["subtask"] for rows in eps.values() for r in rows if r["subtask"]}
     texts |= {rows[0]["instruction"] for rows in eps.values()}
@@ -135,7 +195,7 @@ def main():
         for q in json.loads((out / "eriq" / y.split("\n")[0]).read_text()):
             d, e = q["source"]["dataset"], q["source"]["episode_index"]
             assert f"{d}/{e}" in held, q["id"]
-            sub, n = check_question(q, eps[(d, e)], texts, camera)
+            sub, n = check_question(q, eps[(d, e)], texts, camera, roots, horizon)
             letters[(sub, n, q["gt_answer"])] += 1
             counts[sub] += 1
     m = json.loads((out / "train/manifest.json").read_text())

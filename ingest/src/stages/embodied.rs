@@ -68,6 +68,9 @@ pub(crate) struct ChunkInfo {
     pub frames: Vec<(String, i64)>,
     /// Camera names, parallel to `frames`.
     pub cameras: Vec<String>,
+    pub embodiment: String,
+    /// Normalized state at `start_frame`, NaN in slots the row does not fill.
+    pub state: Vec<f32>,
 }
 
 pub(crate) struct Rec {
@@ -120,6 +123,10 @@ pub(crate) fn read_chunks(
                         .map(|v| (v.path.to_string(), v.frame_index))
                         .collect(),
                     cameras: c.video.row(i).map(|v| v.camera.to_string()).collect(),
+                    embodiment: c.embodiment.value(i).to_string(),
+                    state: (i * s..(i + 1) * s)
+                        .map(|k| if c.state_mask.value(k) { c.state[k] } else { f32::NAN })
+                        .collect(),
                 });
         }
     }

@@ -9,7 +9,7 @@
 //! proprio_stats/<task>/<episode>/proprio_stats.h5              states, actions, timestamps
 //! observations/<task>/<episode>/videos/<camera>.mp4            head_color, hand_left_color, ...
 //! observations/<task>/<episode>/depth/                         (not referenced)
-//! parameters/<task>/<episode>/camera/<cam>_{intrinsic,extrinsic}_params*.json
+//! parameters/<task>/<episode>/[parameters/]camera/<cam>_{intrinsic,extrinsic}_params*.json
 //! ```
 //!
 //! # Episodes and text
@@ -95,9 +95,10 @@
 //! Every `*.mp4` under `observations/<task>/<episode>/videos` is one video
 //! stream (`camera` = file stem, time offset 0, `fps` = the rate): a chunk's
 //! `frame_index` is `round(timestamp * fps)`. The camera parameter JSONs of
-//! each episode read are hashed into the provenance inputs next to its HDF5
-//! file.
+//! each episode read (in `camera/` or Beta's `parameters/camera/`, see
+//! [`camera`]) are hashed into the provenance inputs next to its HDF5 file.
 
+pub mod camera;
 pub mod options;
 
 use std::collections::BTreeMap;
@@ -506,10 +507,11 @@ impl Agibot {
         }
         let name = &self.cfg.name;
         inputs.push(hash_file(&path, format!("{name}/{}", r.file))?);
-        let pdir = format!("parameters/{ep_dir}/camera");
-        for f in sorted_files(&root.join(&pdir), ".json")? {
-            let p = root.join(&pdir).join(&f);
-            inputs.push(hash_file(&p, format!("{name}/{pdir}/{f}"))?);
+        for pdir in camera::parameter_dirs(&ep_dir) {
+            for f in sorted_files(&root.join(&pdir), ".json")? {
+                let p = root.join(&pdir).join(&f);
+                inputs.push(hash_file(&p, format!("{name}/{pdir}/{f}"))?);
+            }
         }
         Ok(episode)
     }
@@ -928,7 +930,7 @@ impl Source for Agibot {
             "index_layouts": "sparse (rows = index entries: row j at frame index[j]) or full-length (rows = frames: only the rows of index frames are commands)",
             "effectors": "*/effector/* and */{left,right}_effector/* read each other when missing (left = first half)",
             "videos": "observations/<task>/<episode>/videos/<camera>.mp4",
-            "camera_parameters": "parameters/<task>/<episode>/camera/*.json (hashed in provenance.inputs)",
+            "camera_parameters": "parameters/<task>/<episode>/[parameters/]camera/*.json (hashed in provenance.inputs)",
             "tasks": self.tasks,
         }),
         )

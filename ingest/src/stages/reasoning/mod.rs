@@ -23,9 +23,14 @@
 //! - `QA_DUALVIEW_MATCHING` (episodes with a second camera): a frame of the
 //!   main camera, then four of another camera at moments at least an
 //!   eighth of the episode apart: which one is the same moment?
+//! - `QA_TRAJ_UNDERSTANDING` (datasets given a camera-parameter root, with
+//!   end-effector positions in their state): which sequence of image
+//!   points is the end effector's next path ([`trajectory`]).
+
+mod trajectory;
 
 use std::collections::{BTreeMap, BTreeSet};
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use records::perm::{epoch_key, FeistelPermutation};
 use serde_json::{json, Value};
@@ -51,6 +56,12 @@ pub struct ReasoningOptions {
     pub frames: usize,
     /// The camera whose frames are shown (default: each chunk's first).
     pub camera: Option<String>,
+    /// Dataset name -> AgiBot World root whose `parameters/` calibrate its
+    /// cameras: enables the trajectory questions for that dataset.
+    pub camera_params: Vec<(String, PathBuf)>,
+    /// Width and height of the calibrated camera's images: trajectory
+    /// points are pixels of this grid.
+    pub image_size: (u32, u32),
     pub source_tag: String,
     pub shards: shards::ShardLimits,
 }
@@ -63,6 +74,8 @@ impl Default for ReasoningOptions {
             eval_fraction: 0.2,
             frames: 4,
             camera: None,
+            camera_params: Vec::new(),
+            image_size: (640, 480),
             source_tag: "embodied_mc".into(),
             shards: Default::default(),
         }
@@ -184,6 +197,9 @@ struct Draft {
     at: Vec<usize>,
     /// Image options: shown after `at`'s frames.
     views: Option<Views>,
+    /// What the question was built from, beyond its frames (recorded in
+    /// the ERIQ record's `source`).
+    note: Option<Value>,
 }
 
 /// The frames of another camera offered as options (dual-view matching).
@@ -300,6 +316,7 @@ impl<'a> Gen<'a> {
                 answer: Answer::Placed,
                 at: Episode::spread(a, b, n),
                 views: None,
+                note: None,
             });
         }
     }
@@ -329,6 +346,7 @@ impl<'a> Gen<'a> {
                 answer: Answer::Placed,
                 at: Episode::spread(cur.start, cur.end - 1, self.opts.frames),
                 views: None,
+                note: None,
             });
         }
     }
@@ -356,6 +374,7 @@ impl<'a> Gen<'a> {
                 answer: Answer::Fixed(q),
                 at: vec![i],
                 views: None,
+                note: None,
             });
         }
     }
@@ -386,6 +405,7 @@ impl<'a> Gen<'a> {
                     answer: Answer::YesNo(yes),
                     at: Episode::spread(a, to, self.opts.frames),
                     views: None,
+                    note: None,
                 });
             }
         }
@@ -442,6 +462,7 @@ impl<'a> Gen<'a> {
                     other: b.clone(),
                     at: picked,
                 }),
+                note: None,
             });
         }
     }
@@ -458,6 +479,7 @@ struct Question {
     cameras: Vec<String>,
     /// Multiple choice with the correct option strictly the longest.
     longest: Option<bool>,
+    note: Option<Value>,
 }
 
 impl Gen<'_> {
@@ -476,6 +498,7 @@ impl Gen<'_> {
                     start_frames: at.iter().map(|&i| ep.chunks[i].start_frame).collect(),
                     cameras,
                     longest: None,
+                    note: d.note,
                 };
             }
             (Answer::Placed, Some(v)) => {
@@ -510,6 +533,7 @@ impl Gen<'_> {
             start_frames: at.iter().map(|&i| ep.chunks[i].start_frame).collect(),
             cameras,
             longest: Some(longest),
+            note: d.note,
         }
     }
 }
@@ -571,6 +595,7 @@ pub fn make_reasoning(
             ));
         }
     }
+    let traj = trajectory_data(chunks, opts, &episodes)?;
     let held_out = held_out(&episodes, opts.eval_fraction);
     let mut gen = Gen {
         opts,
@@ -597,6 +622,9 @@ pub fn make_reasoning(
         gen.task_progress(ep, &mut drafts);
         gen.success_detection(ep, &mut drafts);
         gen.dual_view(ep, &mut drafts);
+        if let Some(t) = &traj {
+            gen.trajectory(ep, t, &mut drafts)?;
+        }
         let is_eval = held_out.contains(&e);
         for d in drafts {
             let q = gen.finish(ep, d);
@@ -617,6 +645,42 @@ pub fn make_reasoning(
     let text = serde_json::to_string_pretty(&report).expect("report serializes") + "\n";
     std::fs::write(&path, text).map_err(|e| IngestError::io(&path, e))?;
     Ok(report)
+}
+
+/// The calibration roots, statistics and arm slots trajectory questions
+/// need; `None` when no root is given. A root for a dataset the chunks do
+/// not have is a config error naming the ones they have.
+fn trajectory_data(
+    chunks: &Path,
+    opts: &ReasoningOptions,
+    episodes: &[Episode],
+) -> Result<Option<trajectory::TrajData>, IngestError> {
+    if opts.camera_params.is_empty() {
+        return Ok(None);
+    }
+    let known: BTreeSet<&str> = episodes.iter().map(|e| e.dataset).collect();
+    for (name, _) in &opts.camera_params {
+        if !known.contains(name.as_str()) {
+            return Err(IngestError::config(
+                "camera_params",
+                format!(
+                    "the chunks have no dataset {name:?} (datasets: {})",
+                    known.iter().copied().collect::<Vec<_>>().join(", ")
+                ),
+            ));
+        }
+    }
+    use records::KindAttrs;
+    let ds = records::ChunkAttrs::open(chunks)?;
+    let stats_path = chunks.join("stats.json");
+    Ok(Some(trajectory::TrajData {
+        roots: opts.camera_params.iter().cloned().collect(),
+        stats: records::StatsFile::load(&stats_path)?,
+        stats_path,
+        arms: trajectory::TrajData::arms(&ds.attrs.slot_names),
+        horizon: ds.attrs.horizon,
+        image_size: opts.image_size,
+    }))
 }
 
 fn sorted_unique<'a>(it: impl Iterator<Item = &'a str>) -> Vec<&'a str> {
@@ -676,6 +740,9 @@ fn source(ep: &Episode, q: &Question) -> Value {
         json!({"dataset": ep.dataset, "episode_index": ep.index, "start_frames": q.start_frames});
     if !q.cameras.is_empty() {
         s["cameras"] = json!(q.cameras);
+    }
+    if let Some(n) = &q.note {
+        s["trajectory"] = n.clone();
     }
     s
 }

@@ -1119,7 +1119,9 @@ fn agibot_calibration_gives_trajectory_questions_equal_to_opencv() {
         .unwrap();
     assert!(c.status.success(), "{}", text(&c));
     let counts: serde_json::Value = serde_json::from_slice(&c.stdout).unwrap();
-    let held = counts["eval"]["QA_TRAJ_UNDERSTANDING"].as_u64().unwrap_or(0);
+    let held = counts["eval"]["QA_TRAJ_UNDERSTANDING"]
+        .as_u64()
+        .unwrap_or(0);
     assert!(held >= 6, "{held} trajectory questions checked: {counts}");
     // A dataset the chunks do not have is named with the ones they have.
     let o = make(&t.path().join("bad"), &["nosuch=/x".into()]);
@@ -1132,13 +1134,19 @@ fn agibot_calibration_gives_trajectory_questions_equal_to_opencv() {
     let cam = "parameters/327/648640/camera";
     std::fs::create_dir_all(broken.join(cam)).unwrap();
     std::fs::copy(
-        fixtures().join("agibot-sparse").join(cam).join("head_intrinsic_params.json"),
+        fixtures()
+            .join("agibot-sparse")
+            .join(cam)
+            .join("head_intrinsic_params.json"),
         broken.join(cam).join("head_intrinsic_params.json"),
     )
     .unwrap();
     let ext = broken.join(cam).join("head_extrinsic_params_aligned.json");
-    std::fs::write(&ext, r#"{"extrinsic": {"rotation_matrix": [[1, 0, 0]], "translation_vector": [0, 0, 0]}}"#)
-        .unwrap();
+    std::fs::write(
+        &ext,
+        r#"{"extrinsic": {"rotation_matrix": [[1, 0, 0]], "translation_vector": [0, 0, 0]}}"#,
+    )
+    .unwrap();
     let o = make(
         &t.path().join("bad2"),
         &[format!("agibot_sparse={}", broken.display())],
@@ -1146,7 +1154,8 @@ fn agibot_calibration_gives_trajectory_questions_equal_to_opencv() {
     assert!(!o.status.success());
     let e = text(&o);
     assert!(
-        e.contains("head_extrinsic_params_aligned.json") && e.contains("extrinsic entry 0: rotation_matrix"),
+        e.contains("head_extrinsic_params_aligned.json")
+            && e.contains("extrinsic entry 0: rotation_matrix"),
         "{e}"
     );
 }

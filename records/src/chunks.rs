@@ -402,7 +402,9 @@ impl<'a> ChunkColumns<'a> {
             actions: actions.values(),
             action_valid: fixed_items(batch, "action_valid", Some(h))?.0,
             action_mask: fixed_items(batch, "action_mask", Some(s))?.0,
-            state: fixed_items::<Float32Array>(batch, "state", Some(s))?.0.values(),
+            state: fixed_items::<Float32Array>(batch, "state", Some(s))?
+                .0
+                .values(),
             state_mask: fixed_items(batch, "state_mask", Some(s))?.0,
             instruction: column(batch, "instruction")?,
             subtask: column(batch, "subtask")?,

@@ -125,7 +125,13 @@ pub(crate) fn read_chunks(
                     cameras: c.video.row(i).map(|v| v.camera.to_string()).collect(),
                     embodiment: c.embodiment.value(i).to_string(),
                     state: (i * s..(i + 1) * s)
-                        .map(|k| if c.state_mask.value(k) { c.state[k] } else { f32::NAN })
+                        .map(|k| {
+                            if c.state_mask.value(k) {
+                                c.state[k]
+                            } else {
+                                f32::NAN
+                            }
+                        })
                         .collect(),
                 });
         }

@@ -107,7 +107,10 @@ impl Calibration {
         };
         let (fx, fy) = (num(&["fx"], None)?, num(&["fy"], None)?);
         if fx <= 0.0 || fy <= 0.0 {
-            return Err(IngestError::meta(intrinsic, "intrinsic.fx / fy must be > 0"));
+            return Err(IngestError::meta(
+                intrinsic,
+                "intrinsic.fx / fy must be > 0",
+            ));
         }
         let mut dist = [0.0; 5];
         for (d, n) in dist.iter_mut().zip(["k1", "k2", "p1", "p2", "k3"]) {
@@ -174,7 +177,10 @@ fn read_poses(path: &Path) -> Result<Vec<Pose>, IngestError> {
 }
 
 fn bad_pose(path: &Path, i: usize, reason: String) -> IngestError {
-    IngestError::meta(PathBuf::from(path), format!("extrinsic entry {i}: {reason}"))
+    IngestError::meta(
+        PathBuf::from(path),
+        format!("extrinsic entry {i}: {reason}"),
+    )
 }
 
 fn pose(e: &Value) -> Result<Pose, String> {
@@ -231,7 +237,10 @@ mod tests {
         // 0.1 m to the base's +y at 1 m depth: 0.1 * fx to the right;
         // 0.2 m up (+z): 0.2 * fy up the image.
         let p = cal.project(7, [0.0, 0.1, 0.2]).unwrap();
-        assert!((p[0] - 370.0).abs() < 1e-9 && (p[1] - 160.0).abs() < 1e-9, "{p:?}");
+        assert!(
+            (p[0] - 370.0).abs() < 1e-9 && (p[1] - 160.0).abs() < 1e-9,
+            "{p:?}"
+        );
         assert_eq!(cal.project(0, [2.0, 0.0, 0.0]), None, "behind the camera");
     }
 }

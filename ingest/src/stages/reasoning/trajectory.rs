@@ -153,7 +153,11 @@ impl Scene {
         let back = self.walk(arm, f0, -1);
         let moved = order.iter().filter_map(|&m| {
             let w = self.walk(arm, m, 1)?;
-            Some(w.iter().map(|p| add(here, sub(*p, w[0]))).collect::<Vec<_>>())
+            Some(
+                w.iter()
+                    .map(|p| add(here, sub(*p, w[0])))
+                    .collect::<Vec<_>>(),
+            )
         });
         for cand in back.into_iter().chain(moved) {
             if chosen.len() == 4 {
@@ -225,7 +229,9 @@ impl Gen<'_> {
         // move in this episode has none).
         let askable: Vec<(usize, Vec<(i64, Path2)>)> = (0..data.arms.len())
             .map(|arm| {
-                let at = frames.iter().filter_map(|&f| Some((f, scene.truth(arm, f)?)));
+                let at = frames
+                    .iter()
+                    .filter_map(|&f| Some((f, scene.truth(arm, f)?)));
                 (arm, at.collect::<Vec<_>>())
             })
             .filter(|(_, at)| !at.is_empty())

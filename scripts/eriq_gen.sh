@@ -20,7 +20,11 @@ for spec in demo-g1:demo-g1.toml so101:so101.toml rlds-bridge:rlds-bridge.toml a
   rm -rf "$work/$name-chunks" "$work/$name"
   "$bin" ingest --config "configs/$cfg" --out "$work/$name-chunks" --no-progress >/dev/null
   camera=()
-  [ "$name" = agibot-fixture ] && camera=(--camera head_color)
+  # The fixture's AgiBot sources with their calibration: trajectory questions.
+  [ "$name" = agibot-fixture ] && camera=(--camera head_color
+    --camera-params agibot_beta=out/fixtures/hdf5/agibot-beta
+    --camera-params agibot_aligned=out/fixtures/hdf5/agibot-aligned
+    --camera-params agibot_sparse=out/fixtures/hdf5/agibot-sparse)
   { echo "## $name ($cfg)"; "$bin" make-eriq --chunks "$work/$name-chunks" --out "$work/$name" "${camera[@]}"; echo; } \
     | tee -a "$res/counts.txt"
   cp "$work/$name/report.json" "$res/$name-report.json"

@@ -173,7 +173,7 @@ fn rlds_bridge_ingests_with_stats_instructions_and_image_refs() {
     let distinct: std::collections::BTreeSet<&str> = rows.iter().map(|r| r.2.as_str()).collect();
     assert_eq!(distinct.len(), 4, "{distinct:?}");
 
-    // Images are referenced as <file>#<record>, frame_index = step.
+    // Images are referenced as <file>#<record>#<camera>, frame_index = step.
     let r = rows.iter().find(|r| r.0 == 3 && r.1 == 4).unwrap();
     let cams: Vec<&str> = r.3.iter().map(|v| v.0.as_str()).collect();
     assert_eq!(
@@ -188,7 +188,10 @@ fn rlds_bridge_ingests_with_stats_instructions_and_image_refs() {
     let (_, path, frame, ts) = &r.3[0];
     assert_eq!(
         (path.as_str(), *frame),
-        (format!("{TFRECORD}#3").as_str(), 4)
+        (
+            format!("{TFRECORD}#3#steps/observation/image_0").as_str(),
+            4
+        )
     );
     assert!((ts - 0.8).abs() < 1e-9, "{ts}");
 }
@@ -243,6 +246,55 @@ fn bridge_instructions_become_task_level_multiple_choice_questions() {
     let s = String::from_utf8_lossy(&c.stdout);
     assert!(s.contains("QA_ACTION_UNDERSTANDING/4"), "{s}");
     println!("{}", s.trim());
+}
+
+#[test]
+fn embedded_images_become_frames_equal_to_the_records_own_jpegs() {
+    // Each camera has its own reference (<file>#<record>#<camera>), so
+    // `frames` decodes every camera's image of every step (the chunks
+    // reference 4 cameras x 250 steps); the images are checked against an
+    // independent TFRecord reader and Pillow.
+    let t = tempfile::tempdir().unwrap();
+    let chunks = t.path().join("bridge");
+    let o = ingest(&repo().join("configs/rlds-bridge.toml"), &chunks, &[]);
+    assert_eq!(o.status.code(), Some(0), "{}", text(&o));
+    let images = t.path().join("images");
+    let o = run(&[
+        "frames",
+        "--from",
+        chunks.to_str().unwrap(),
+        "--video-root",
+        bridge().to_str().unwrap(),
+        "--out",
+        images.to_str().unwrap(),
+        "--ffmpeg",
+        ffmpeg().to_str().unwrap(),
+        "--no-progress",
+    ]);
+    assert_eq!(o.status.code(), Some(0), "{}", text(&o));
+    let m: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(images.join("manifest.json")).unwrap()).unwrap();
+    assert_eq!(
+        (&m["attrs"]["not_video"], &m["attrs"]["skipped"]),
+        (&serde_json::json!(0), &serde_json::json!(0)),
+        "{}",
+        m["attrs"]
+    );
+    assert_eq!(
+        m["attrs"]["images"],
+        serde_json::json!(1000),
+        "{}",
+        m["attrs"]
+    );
+    let c = std::process::Command::new(python())
+        .arg(repo().join("tests/python/check_frames.py"))
+        .arg(&images)
+        .arg(bridge())
+        .arg("448")
+        .output()
+        .unwrap();
+    assert!(c.status.success(), "{}", text(&c));
+    println!("{}", String::from_utf8_lossy(&c.stdout).trim());
 }
 
 /// A config over `root` with one episode per unit; `extra` goes into the

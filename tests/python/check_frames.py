@@ -5,8 +5,11 @@ Usage: check_frames.py IMAGES_DIR VIDEO_ROOT MAX_SIDE
 For every row: Pillow decodes the stored JPEG; PyAV (its own FFmpeg
 libraries) decodes frame `frame_index` of `file` by counting decoded frames
 from the start, or, for an HDF5 image dataset (`file#/dataset`), h5py reads
-row `frame_index` (raw RGB, or an encoded image Pillow decodes); they must
-agree in presentation time (1e-6 s; NaN for HDF5 rows), size (the
+row `frame_index` (raw RGB, or an encoded image Pillow decodes), for an
+RLDS reference (`file#record#feature`) the TFRecord reader of
+tests/fixtures/make_hdf5_fixtures.py (framing and tf.train.Example in
+Python) takes entry `frame_index` of the feature; they must
+agree in presentation time (1e-6 s; NaN for HDF5 rows and TFRecord images), size (the
 frame scaled to fit MAX_SIDE, aspect kept, 0 = unscaled) and pixels (PSNR
 above 30 dB against the frame scaled the same way by Pillow), and the row's
 key and xxh3 must be those of its reference and bytes. Prints the count and
@@ -60,6 +63,19 @@ for r in rows:
     by_file.setdefault(r["key"].rsplit("#frame=", 1)[0], []).append(r)
 worst, n = 99.0, 0
 for loc, want in sorted(by_file.items()):
+    parts = loc.split("#")
+    if len(parts) == 3 and parts[1].isdigit():
+        # An image feature of one TFRecord record (RLDS).
+        sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "fixtures"))
+        from make_hdf5_fixtures import parse_example, tfrecords
+        file, record, feature = parts[0], int(parts[1]), parts[2]
+        data = next(d for k, d in enumerate(tfrecords(root / file)) if k == record)
+        images = parse_example(bytes(data), {feature})[feature]
+        for r in want:
+            ref = Image.open(io.BytesIO(bytes(images[r["frame_index"]])))
+            assert r["file"] == file and math.isnan(r["timestamp"]), r["key"]
+            worst, n = min(worst, compare(r, ref, r["key"])), n + 1
+        continue
     if "#" in loc and not loc.split("#", 1)[0].endswith((".hdf5", ".h5")):
         # An image topic of a recording: message k on the topic is frame k.
         from rosbags.highlevel import AnyReader

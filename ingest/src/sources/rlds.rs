@@ -45,15 +45,17 @@
 //! `VideoStream` with
 //!
 //! * `camera` = the full feature name, e.g. `steps/observation/image_0`;
-//! * `path` = `<tfrecord file name>#<record index within that file>`,
+//! * `path` = `<tfrecord file name>#<record index within that file>#<camera>`,
 //!   relative to the source root (the version folder), e.g.
-//!   `bridge_dataset-train.tfrecord-00000-of-00001#3`;
+//!   `bridge_dataset-train.tfrecord-00000-of-00001#3#steps/observation/image_0`
+//!   (one string per stream, as HDF5 sources name file and image dataset,
+//!   so each camera's frames have their own references);
 //! * `time_offset` = 0 and `fps` = the dataset fps, so a chunk's
 //!   `frame_index` (`round(timestamp * fps)`) is the step index.
 //!
 //! To fetch the image of a chunk: read record `#N` of the file, decode its
 //! `tf.train.Example`, take the bytes feature `camera` and its entry
-//! `frame_index` (an encoded JPEG or PNG).
+//! `frame_index` (an encoded JPEG or PNG); `pipeline frames` does.
 //!
 //! # Planning and damage
 //!
@@ -1009,7 +1011,7 @@ impl Rlds {
             .iter()
             .map(|cam| VideoStream {
                 camera: cam.clone(),
-                path: format!("{rel}#{local}"),
+                path: format!("{rel}#{local}#{cam}"),
                 time_offset: 0.0,
                 fps: self.fps,
                 recorded: Vec::new(),

@@ -11,6 +11,9 @@
 //! assumes is reported instead of silently giving the wrong moment. A frame
 //! that cannot be produced (a missing file, an index past the end) is a
 //! per-record error naming the file and frame; the other frames land.
+//! Images stored rather than filmed (HDF5 image rows, a recording's image
+//! messages, RLDS images inside TFRecord records) go through the same
+//! scaler and encoder.
 //! ffmpeg is a subprocess, not a linked library: the build stays free of
 //! codec libraries, and any ffmpeg with the codecs (AV1 for LeRobot, H.264
 //! for AgiBot) works: `--ffmpeg`, `$PIPELINE_FFMPEG`, or `ffmpeg` on PATH.
@@ -28,7 +31,9 @@ use serde::{Deserialize, Serialize};
 use serde_json::{json, Value};
 use shards::{InputFile, RecordKind, ShardLimits};
 
+use crate::formats::example_proto::{parse_example, Values};
 use crate::formats::ros::{self, Decoder};
+use crate::formats::tfrecord::RecordReader;
 use crate::IngestError;
 
 /// Bad references listed in the manifest (all are counted).
@@ -154,6 +159,10 @@ impl FramesJob {
         }
         let decoded = match &v.dataset {
             Some(d) if is_hdf5(&v.file) => decode_rows(&self.opts, &path, d, &v.frames),
+            Some(inner) if record_feature(inner).is_some() => {
+                let (record, feature) = record_feature(inner).expect("checked");
+                decode_record(&self.opts, &path, record, feature, &v.frames)
+            }
             Some(topic) => decode_messages(&self.opts, &path, topic, &v.frames),
             None => decode(&self.opts, &path, &v.frames),
         };
@@ -235,19 +244,30 @@ fn chunk_refs(dir: &Path, only: Option<&str>) -> Result<(Vec<String>, u64, Strin
 }
 
 /// Where a reference's frame lives: a video file, an image dataset of an
-/// HDF5 file (`<file>.hdf5#/observations/images/<cam>`) or an image topic
-/// of a recording (`<recording>#/<topic>`); `None` for what this stage does
-/// not decode (RLDS `file#record` references).
+/// HDF5 file (`<file>.hdf5#/observations/images/<cam>`), an image topic
+/// of a recording (`<recording>#/<topic>`) or an image feature of a
+/// TFRecord record (`<file>#<record>#<feature>`, RLDS); `None` for what
+/// this stage does not decode.
 fn locate(r: &str) -> Option<(String, Option<String>, i64)> {
     let (loc, n) = r.rsplit_once("#frame=")?;
     let n = n.parse::<i64>().ok().filter(|&n| n >= 0)?;
     match loc.split_once('#') {
         None => Some((loc.to_string(), None, n)),
-        Some((file, inner)) if inner.starts_with('/') => {
+        Some((file, inner)) if inner.starts_with('/') || record_feature(inner).is_some() => {
             Some((file.to_string(), Some(inner.to_string()), n))
         }
         Some(_) => None,
     }
+}
+
+/// `<record>#<feature>` of an RLDS reference.
+fn record_feature(inner: &str) -> Option<(u64, &str)> {
+    let (rec, feature) = inner.split_once('#')?;
+    let rec = rec
+        .parse()
+        .ok()
+        .filter(|_| rec.bytes().all(|b| b.is_ascii_digit()))?;
+    (!feature.is_empty()).then_some((rec, feature))
 }
 
 fn is_hdf5(file: &str) -> bool {
@@ -536,6 +556,62 @@ fn decode_rows(
         opts,
         frames.iter().map(|&f| read(f)).collect(),
     ))
+}
+
+/// Entries `frames` (step indices) of the bytes feature `feature` of record
+/// `record` of a TFRecord file: RLDS stores each step's image, encoded
+/// (JPEG or PNG), in the episode's record. No presentation time:
+/// `timestamp` is NaN.
+fn decode_record(
+    opts: &FramesOptions,
+    path: &Path,
+    record: u64,
+    feature: &str,
+    frames: &[i64],
+) -> Result<Vec<Result<Decoded, String>>, String> {
+    let data = read_record(path, record)?;
+    let ex = parse_example(&data)
+        .map_err(|e| format!("record {record}: malformed tf.train.Example: {e}"))?;
+    let images = match ex.features.get(feature) {
+        Some(Values::Bytes(b)) => b,
+        Some(v) => {
+            let kind = v.kind();
+            return Err(format!(
+                "record {record}: feature {feature} is a {kind}, not images"
+            ));
+        }
+        None => return Err(format!("record {record} has no feature {feature}")),
+    };
+    let still = |f: i64| -> Result<(f64, Still), String> {
+        let bytes = usize::try_from(f)
+            .ok()
+            .and_then(|f| images.get(f))
+            .ok_or_else(|| format!("past the record's {} images", images.len()))?;
+        Ok((f64::NAN, Still::encoded(bytes)?))
+    };
+    Ok(encode_stills(
+        opts,
+        frames.iter().map(|&f| still(f)).collect(),
+    ))
+}
+
+/// The data of record `record` (from 0) of a TFRecord file, its CRCs checked.
+fn read_record(path: &Path, record: u64) -> Result<Vec<u8>, String> {
+    let file = std::fs::File::open(path).map_err(|e| e.to_string())?;
+    let len = file.metadata().map_err(|e| e.to_string())?.len();
+    let mut r = RecordReader::new(std::io::BufReader::new(file), len);
+    for k in 0..=record {
+        let n = r
+            .next_header()
+            .map_err(|e| e.to_string())?
+            .ok_or_else(|| format!("the file has {k} records, not {}", record + 1))?;
+        if k == record {
+            return r.read_data(n).map_err(|e| e.to_string());
+        }
+        r.skip_data_by_seeking(n, Some(0))
+            .map_err(|e| e.to_string())?;
+    }
+    unreachable!("the loop returns at k == record")
 }
 
 /// Messages `frames` (indices on the topic) of an image topic of a

@@ -420,8 +420,8 @@ impl<'a> Gen<'a> {
             Some(name) => first.cameras.iter().position(|c| c == name),
             None => Some(0),
         };
-        // Another camera whose frames are different images (RLDS cameras
-        // share one reference string and cannot be told apart by it).
+        // Another camera whose frames are different images (not a second
+        // name for the same stream).
         let other = main.and_then(|m| {
             (0..first.cameras.len()).find(|&k| k != m && first.frames[k] != first.frames[m])
         });

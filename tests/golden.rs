@@ -227,7 +227,7 @@ fn all_rows(d: &ShardDataset) -> RecordBatch {
 /// `dump_expected.py`'s `plain`: NaN as null, binary as `{len}`.
 fn cell(a: &dyn Array, i: usize) -> serde_json::Value {
     use arrow_array::cast::AsArray;
-    use arrow_array::types::{Int64Type, UInt16Type, UInt32Type, UInt64Type};
+    use arrow_array::types::{Int32Type, Int64Type, UInt16Type, UInt32Type, UInt64Type};
     use arrow_schema::DataType as D;
     use serde_json::{json, Value};
     if a.is_null(i) {
@@ -236,6 +236,7 @@ fn cell(a: &dyn Array, i: usize) -> serde_json::Value {
     let float = |v: f64| if v.is_nan() { Value::Null } else { json!(v) };
     match a.data_type() {
         D::Boolean => json!(a.as_boolean().value(i)),
+        D::Int32 => json!(a.as_primitive::<Int32Type>().value(i)),
         D::Int64 => json!(a.as_primitive::<Int64Type>().value(i)),
         D::UInt64 => json!(a.as_primitive::<UInt64Type>().value(i)),
         D::UInt32 => json!(a.as_primitive::<UInt32Type>().value(i)),
@@ -323,7 +324,9 @@ fn check_shards<A: records::KindAttrs>(
     for (k, v) in want["attrs"].as_object().unwrap() {
         match v {
             // Dataset references: compared without their path.
-            serde_json::Value::Object(sub) if k == "chunks" || k == "codes" => {
+            serde_json::Value::Object(sub)
+                if ["chunks", "codes", "source"].contains(&k.as_str()) =>
+            {
                 for (sk, sv) in sub {
                     assert_eq!(&typed[k][sk], sv, "{name}: attrs.{k}.{sk}");
                 }
@@ -599,6 +602,52 @@ fn todays_embodied_templates_reproduce_the_golden_vqa() {
     assert_rerun_reproduces(
         "vqa_v1_embodied",
         &["make-embodied-vqa", "--chunks", "action_chunks_v1_h30"],
+    );
+}
+
+#[test]
+fn golden_images_v1_still_reads_with_the_same_content() {
+    let name = "images_v1";
+    let want = expected(name);
+    let o = records::ImagesAttrs::open(&golden_dir(name)).unwrap();
+    let all = check_shards(name, &o, &records::images_schema(), &want, &["key"]);
+    assert_eq!(o.attrs.images_format, 1);
+    let input = records::ChunkAttrs::open(&golden_dir("frames_input_v1")).unwrap();
+    assert_eq!(o.attrs.source.manifest_xxh3, input.manifest_xxh3);
+    // The JPEG bytes: xxhash's digest and Pillow's size of them.
+    let jpeg = col::<arrow_array::BinaryArray>(&all, "jpeg");
+    let got: Vec<serde_json::Value> = (0..all.num_rows())
+        .map(|r| {
+            let b = jpeg.value(r);
+            let (w, h) = (
+                col::<arrow_array::Int32Array>(&all, "width").value(r),
+                col::<arrow_array::Int32Array>(&all, "height").value(r),
+            );
+            serde_json::json!({"xxh3": shards::xxh3_hex(b), "size": [w, h]})
+        })
+        .collect();
+    assert_eq!(serde_json::json!(got), want["jpegs"]);
+}
+
+#[test]
+fn todays_frames_reproduce_the_golden_images() {
+    // The same ffmpeg build (the pinned imageio-ffmpeg wheel) encodes the
+    // same bytes; the decoder line is part of the frozen attrs.
+    let ffmpeg = ffmpeg();
+    assert_rerun_reproduces(
+        "images_v1",
+        &[
+            "frames",
+            "--from",
+            "frames_input_v1",
+            "--video-root",
+            "../../../data/lerobot-v21-unitree-g1",
+            "--max-side",
+            "160",
+            "--ffmpeg",
+            ffmpeg.to_str().unwrap(),
+            "--no-progress",
+        ],
     );
 }
 

@@ -3,7 +3,7 @@ and json only (never the pipeline's own readers).
 
     dump_expected.py DIR          an action_chunks dataset (make.sh SHARDS [STATS])
     dump_expected.py KIND DIR     KIND = codes, decoded, vqa, mixed, cursor,
-                                  checkpoint or fast (make.sh KIND VERSION)
+                                  checkpoint, fast or images (make.sh KIND VERSION)
 """
 import json
 import math
@@ -138,6 +138,23 @@ def checkpoint(d):
     return {"config": json.load(open(f"{d}/config.json"))}
 
 
+def images(ds):
+    """Every row (few), the JPEG as its length, xxh3 (xxhash) and size (Pillow)."""
+    import io
+    import xxhash
+    from PIL import Image
+    m, t = table(ds)
+    rows = t.to_pylist()
+    out = header(m, t)
+    out["attrs"] = {k: v for k, v in m["attrs"].items() if k != "source"}
+    out["attrs"]["source"] = {"manifest_xxh3": m["attrs"]["source"]["manifest_xxh3"]}
+    out["keys"] = [[r["key"]] for r in rows]
+    out["rows"] = {str(i): plain(r) for i, r in enumerate(rows)}
+    out["jpegs"] = [{"xxh3": xxhash.xxh3_64_hexdigest(r["jpeg"]),
+                     "size": list(Image.open(io.BytesIO(r["jpeg"])).size)} for r in rows]
+    return out
+
+
 def fast(d):
     meta = json.load(open(f"{d}/fast.json"))
     tok = json.load(open(f"{d}/tokenizer.json"))
@@ -160,5 +177,5 @@ if len(sys.argv) == 2:
     print(json.dumps(chunks(sys.argv[1]), indent=1))
 else:
     kinds = {"codes": codes, "decoded": decoded, "vqa": vqa, "mixed": mixed,
-             "cursor": cursor, "checkpoint": checkpoint, "fast": fast}
+             "cursor": cursor, "checkpoint": checkpoint, "fast": fast, "images": images}
     print(json.dumps(kinds[sys.argv[1]](sys.argv[2]), indent=1))

@@ -14,6 +14,7 @@
 #     cursor 1       mix_cursor_v1          mix-cursor --stage 2 --step 4 golden-mix.toml
 #     checkpoint 1   fact_checkpoint_v1     config.json of models/fact-multi-L16 (fact-checkpoint v1)
 #     fast 1         fast_tokenizer_v1      FAST (defaults) fitted on action_chunks_v1_stats_v2
+#     images 1       images_v1              frames of frames_input_v1 (G1 episode 1, golden-g1-frames.toml), max side 160
 # The pipeline runs inside this folder with relative paths, so the paths it
 # records (attrs.chunks.path, ...) do not name the machine that made them.
 # Each folder's expectation NAME.expected.json is written by dump_expected.py
@@ -140,6 +141,18 @@ case "$kind" in
       "$here/action_chunks_v1_stats_v2" "$here/$name")
     want "$name" "fast-tokenizer version " "$(field "$name/fast.json" version)" "$v"
     expect fast "$name"
+    ;;
+  images)
+    name="images_v$v"
+    frozen "$name"
+    [ -e frames_input_v1 ] || {
+      "$bin" ingest --config golden-g1-frames.toml --out frames_input_v1 --no-progress
+      rm -rf frames_input_v1/_jobs
+    }
+    "$bin" frames --from frames_input_v1 --video-root ../../../data/lerobot-v21-unitree-g1 \
+      --out "$name" --max-side 160 --ffmpeg "$PIPELINE_FFMPEG" --no-progress
+    want "$name" "images_format " "$(field "$name/manifest.json" attrs images_format)" "$v"
+    sealed "$name" images
     ;;
   *)
     echo "unknown kind $kind (see the list at the top of make.sh)" >&2

@@ -92,3 +92,53 @@ fn referenced_frames_are_the_frames_pyav_decodes_and_a_missing_video_fails_its_r
     assert!(text(&o).contains(" 0 ran, 0 failed"), "{}", text(&o));
     assert_eq!(std::fs::read(out.join("manifest.json")).unwrap(), before);
 }
+
+#[test]
+fn a_mixed_stream_hands_back_the_extracted_frames() {
+    // Embodied questions over the G1 chunks, mixed into a stream; the
+    // trainer's reader, given the images dataset, attaches each
+    // observation's JPEG (tests/python/check_stream_images.py).
+    let t = tempfile::tempdir().unwrap();
+    let chunks = chunks(t.path());
+    let images = t.path().join("images");
+    assert_eq!(frames(&chunks, &images).status.code(), Some(2));
+    let vqa = t.path().join("vqa");
+    let o = run(&[
+        "make-embodied-vqa",
+        "--chunks",
+        chunks.to_str().unwrap(),
+        "--out",
+        vqa.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", text(&o));
+    let cfg = t.path().join("mix.toml");
+    std::fs::write(
+        &cfg,
+        format!(
+            "seed = 0\nglobal_batch = 4\nsteps_per_unit = 2\n\n[[sources]]\nid = \"embodied\"\n\
+             path = \"{}\"\n\n[[stage]]\nid = 2\nname = \"s\"\nsteps = 4\n\n\
+             [[stage.sources]]\nsource = \"embodied\"\nweight = 1.0\n",
+            vqa.display()
+        ),
+    )
+    .unwrap();
+    let mixed = t.path().join("mixed");
+    let o = run(&[
+        "mix",
+        "--stage",
+        "2",
+        "--config",
+        cfg.to_str().unwrap(),
+        "--out",
+        mixed.to_str().unwrap(),
+        "--no-progress",
+    ]);
+    assert!(o.status.success(), "{}", text(&o));
+    let c = std::process::Command::new(python())
+        .arg(repo().join("tests/python/check_stream_images.py"))
+        .args([&mixed, &images])
+        .output()
+        .unwrap();
+    assert!(c.status.success(), "{}", text(&c));
+    println!("{}", String::from_utf8_lossy(&c.stdout).trim());
+}

@@ -1,6 +1,7 @@
 """Trainer-side reader of `mixed_samples` streams written by `pipeline mix`,
 its packed sequences (`PackedStream`, from `pipeline pack`), the decoded
-frames observations point at (`ImageStore`, from `pipeline frames`), and
+frames observations point at (`ImageStore`, from `pipeline frames`, or
+attached to each observation with `MixedStream(..., images=...)`), and
 (`vla_stream.fact`) the FACT decoder for the policy side.
 
 Only pyarrow is needed. `MixedStream` is shaped like a torch

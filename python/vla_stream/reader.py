@@ -63,11 +63,16 @@ class MixedStream:
     `.num_workers` (torch's WorkerInfo), or a callable returning either.
     Workers of one rank split its steps round-robin (step % num_workers).
     Samples are dicts of the shard columns; `columns` limits them.
+    `images`: an `ImageStore`, an `images` dataset path, or a list of them
+    (one per source root): each observation then carries `jpeg`, the
+    extracted frame's bytes (None where no store has it, e.g. an image file
+    the trainer opens itself).
     """
 
     def __init__(self, path, rank=0, world_size=1, start_step=0, cursor=None,
-                 worker_info=None, columns=None):
+                 worker_info=None, columns=None, images=None):
         self.path = path
+        self.images = _stores(images)
         self.manifest = load_manifest(path)
         a = self.manifest["attrs"]
         self.global_batch = int(a["global_batch"])
@@ -159,5 +164,28 @@ class MixedStream:
                 t = t.filter(keep)
                 if self.columns:
                     t = t.select(self.columns)
-                yield from t.to_pylist()
+                for sample in t.to_pylist():
+                    if self.images and sample.get("observations"):
+                        for o in sample["observations"]:
+                            o["jpeg"] = _lookup(self.images, o)
+                    yield sample
                 row += n
+
+
+def _stores(images):
+    from .images import ImageStore
+    if images is None:
+        return []
+    if isinstance(images, (str, os.PathLike, ImageStore)):
+        images = [images]
+    return [i if isinstance(i, ImageStore) else ImageStore(i) for i in images]
+
+
+def _lookup(stores, observation):
+    from .images import frame_key
+    key = frame_key(observation)
+    for s in stores:
+        data = s.get(key)
+        if data is not None:
+            return data
+    return None

@@ -1354,8 +1354,14 @@ slots.state = ["right_arm.0-2"]
         assert_eq!(eps[1].timestamps, vec![0.0, 0.1]);
         assert_eq!(eps[2].instructions, vec!["push".to_string()]);
         assert_eq!(eps[2].videos[0].camera, "steps/observation/wrist");
-        assert_eq!(eps[2].videos[0].path, "toy-train.tfrecord-00001-of-00002#0");
-        assert_eq!(eps[1].videos[0].path, "toy-train.tfrecord-00000-of-00002#1");
+        assert_eq!(
+            eps[2].videos[0].path,
+            "toy-train.tfrecord-00001-of-00002#0#steps/observation/wrist"
+        );
+        assert_eq!(
+            eps[1].videos[0].path,
+            "toy-train.tfrecord-00000-of-00002#1#steps/observation/wrist"
+        );
     }
 
     #[test]

@@ -295,6 +295,38 @@ fn embedded_images_become_frames_equal_to_the_records_own_jpegs() {
         .unwrap();
     assert!(c.status.success(), "{}", text(&c));
     println!("{}", String::from_utf8_lossy(&c.stdout).trim());
+    // The same references into a file cut in the middle of record 20: the
+    // 20 records before it land, each image of the 5 after fails by name.
+    let root = damaged(t.path(), |b, spans| b.truncate(spans[20].start + 10));
+    let cut = t.path().join("cut");
+    let o = run(&[
+        "frames",
+        "--from",
+        chunks.to_str().unwrap(),
+        "--video-root",
+        root.to_str().unwrap(),
+        "--out",
+        cut.to_str().unwrap(),
+        "--ffmpeg",
+        ffmpeg().to_str().unwrap(),
+        "--no-progress",
+    ]);
+    assert_eq!(o.status.code(), Some(2), "{}", text(&o));
+    let m: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(cut.join("manifest.json")).unwrap()).unwrap();
+    assert_eq!(
+        (&m["attrs"]["images"], &m["attrs"]["skipped"]),
+        (&serde_json::json!(800), &serde_json::json!(200)),
+        "{}",
+        m["attrs"]
+    );
+    let first = m["attrs"]["bad_records"][0].as_str().unwrap();
+    assert!(
+        first.starts_with(&format!(
+            "{TFRECORD}#20#steps/observation/image_0: frame 0: record 20"
+        )) && first.contains("unreadable after record 20"),
+        "{first}"
+    );
 }
 
 /// A config over `root` with one episode per unit; `extra` goes into the

@@ -254,6 +254,16 @@ impl<R: Read> RecordReader<R> {
 }
 
 impl<R: Read + Seek> RecordReader<R> {
+    /// Continue at the record header at byte `offset` (one found by an
+    /// earlier walk of the same file).
+    pub fn seek_to(&mut self, offset: u64) -> Result<(), RecordError> {
+        self.inner
+            .seek(std::io::SeekFrom::Start(offset))
+            .map_err(RecordError::Io)?;
+        self.offset = offset;
+        Ok(())
+    }
+
     /// Move to the next record after the data of the record whose header was
     /// just read. `consumed` is how many data bytes the caller has read since
     /// the header (a relative seek then keeps a `BufReader`'s buffer); `None`

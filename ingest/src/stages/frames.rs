@@ -143,7 +143,13 @@ impl FramesJob {
         })
     }
 
-    fn decode_file(&self, v: &VideoFrames, rows: &mut Vec<ImageRecord>, bad: &mut Vec<String>) {
+    fn decode_file(
+        &self,
+        v: &VideoFrames,
+        records: &mut RecordIndex,
+        rows: &mut Vec<ImageRecord>,
+        bad: &mut Vec<String>,
+    ) {
         let path = self.opts.video_root.join(&v.file);
         let name = v.reference();
         let bad_all = |bad: &mut Vec<String>, reason: &str| {
@@ -161,7 +167,7 @@ impl FramesJob {
             Some(d) if is_hdf5(&v.file) => decode_rows(&self.opts, &path, d, &v.frames),
             Some(inner) if record_feature(inner).is_some() => {
                 let (record, feature) = record_feature(inner).expect("checked");
-                decode_record(&self.opts, &path, record, feature, &v.frames)
+                decode_record(&self.opts, records, &path, record, feature, &v.frames)
             }
             Some(topic) => decode_messages(&self.opts, &path, topic, &v.frames),
             None => decode(&self.opts, &path, &v.frames),
@@ -272,6 +278,27 @@ fn record_feature(inner: &str) -> Option<(u64, &str)> {
 
 fn is_hdf5(file: &str) -> bool {
     file.ends_with(".hdf5") || file.ends_with(".h5")
+}
+
+/// Units of `per_unit` distinct files: the streams of one file (an HDF5
+/// file's cameras, a recording's topics, a TFRecord file's records) stay
+/// in one unit, so the file is opened and hashed once.
+fn by_files(videos: &[VideoFrames], per_unit: usize) -> Vec<&[VideoFrames]> {
+    let mut units = Vec::new();
+    let (mut start, mut files) = (0, 0);
+    for (i, v) in videos.iter().enumerate() {
+        if i > 0 && videos[i - 1].file != v.file {
+            files += 1;
+            if files == per_unit {
+                units.push(&videos[start..i]);
+                (start, files) = (i, 0);
+            }
+        }
+    }
+    if start < videos.len() {
+        units.push(&videos[start..]);
+    }
+    units
 }
 
 /// Distinct frames per video file (or HDF5 image dataset), in file and
@@ -564,12 +591,13 @@ fn decode_rows(
 /// `timestamp` is NaN.
 fn decode_record(
     opts: &FramesOptions,
+    records: &mut RecordIndex,
     path: &Path,
     record: u64,
     feature: &str,
     frames: &[i64],
 ) -> Result<Vec<Result<Decoded, String>>, String> {
-    let data = read_record(path, record)?;
+    let data = records.read(path, record)?;
     let ex = parse_example(&data)
         .map_err(|e| format!("record {record}: malformed tf.train.Example: {e}"))?;
     let images = match ex.features.get(feature) {
@@ -595,23 +623,70 @@ fn decode_record(
     ))
 }
 
-/// The data of record `record` (from 0) of a TFRecord file, its CRCs checked.
-fn read_record(path: &Path, record: u64) -> Result<Vec<u8>, String> {
+/// Where each record of a TFRecord file starts, found once per file and
+/// unit by walking the framing (headers only), so every camera of every
+/// record is one seek, not a walk from the start.
+#[derive(Default)]
+struct RecordIndex {
+    file: PathBuf,
+    /// Header offsets of the records before the first broken one.
+    starts: Vec<u64>,
+    /// Why the walk stopped early, if it did.
+    broken: Option<String>,
+}
+
+type FileRecords = RecordReader<std::io::BufReader<std::fs::File>>;
+
+impl RecordIndex {
+    /// The data of record `record` (from 0), its CRCs checked.
+    fn read(&mut self, path: &Path, record: u64) -> Result<Vec<u8>, String> {
+        if self.file != path {
+            self.index(path)?;
+        }
+        let Some(&at) = self.starts.get(record as usize) else {
+            let n = self.starts.len();
+            return Err(match &self.broken {
+                Some(why) => {
+                    format!("record {record}: the file is unreadable after record {n}: {why}")
+                }
+                None => format!("the file has {n} records, not {}", record + 1),
+            });
+        };
+        let mut r = open_records(path)?;
+        r.seek_to(at).map_err(|e| e.to_string())?;
+        let n = r.next_header().map_err(|e| e.to_string())?;
+        let n = n.ok_or_else(|| format!("record {record}: the file shrank"))?;
+        r.read_data(n).map_err(|e| format!("record {record}: {e}"))
+    }
+
+    fn index(&mut self, path: &Path) -> Result<(), String> {
+        *self = RecordIndex {
+            file: path.to_path_buf(),
+            ..Default::default()
+        };
+        let mut r = open_records(path)?;
+        loop {
+            let at = r.offset();
+            match r.next_header() {
+                Ok(Some(n)) => {
+                    self.starts.push(at);
+                    r.skip_data_by_seeking(n, Some(0))
+                        .map_err(|e| e.to_string())?;
+                }
+                Ok(None) => return Ok(()),
+                Err(e) => {
+                    self.broken = Some(e.to_string());
+                    return Ok(());
+                }
+            }
+        }
+    }
+}
+
+fn open_records(path: &Path) -> Result<FileRecords, String> {
     let file = std::fs::File::open(path).map_err(|e| e.to_string())?;
     let len = file.metadata().map_err(|e| e.to_string())?.len();
-    let mut r = RecordReader::new(std::io::BufReader::new(file), len);
-    for k in 0..=record {
-        let n = r
-            .next_header()
-            .map_err(|e| e.to_string())?
-            .ok_or_else(|| format!("the file has {k} records, not {}", record + 1))?;
-        if k == record {
-            return r.read_data(n).map_err(|e| e.to_string());
-        }
-        r.skip_data_by_seeking(n, Some(0))
-            .map_err(|e| e.to_string())?;
-    }
-    unreachable!("the loop returns at k == record")
+    Ok(RecordReader::new(std::io::BufReader::new(file), len))
 }
 
 /// Messages `frames` (indices on the topic) of an image topic of a
@@ -889,14 +964,14 @@ impl Job for FramesJob {
     }
 
     fn plan(&self) -> Result<Vec<UnitSpec>, JobError> {
-        Ok(self
-            .videos
-            .chunks(self.opts.files_per_unit.max(1))
+        Ok(by_files(&self.videos, self.opts.files_per_unit.max(1))
+            .into_iter()
             .enumerate()
             .map(|(i, group)| UnitSpec {
                 id: i as u32,
                 label: match group {
                     [one] => one.file.clone(),
+                    [first, .., last] if first.file == last.file => first.file.clone(),
                     [first, .., last] => format!("{} .. {}", first.file, last.file),
                     [] => String::new(),
                 },
@@ -910,8 +985,14 @@ impl Job for FramesJob {
         let group: Vec<VideoFrames> = serde_json::from_value(unit.payload.clone())
             .map_err(|e| UnitFailure::new(e.to_string()))?;
         let (mut rows, mut bad, mut inputs) = (Vec::new(), Vec::new(), Vec::new());
-        for v in &group {
-            self.decode_file(v, &mut rows, &mut bad);
+        let mut records = RecordIndex::default();
+        for (k, v) in group.iter().enumerate() {
+            self.decode_file(v, &mut records, &mut rows, &mut bad);
+            ctx.add_items(v.frames.len() as u64);
+            // Each file once (a file's streams are consecutive in a unit).
+            if group.get(k + 1).is_some_and(|n| n.file == v.file) {
+                continue;
+            }
             let path = self.opts.video_root.join(&v.file);
             if let Ok((bytes, xxh3)) = shards::fsio::file_xxh3(&path) {
                 inputs.push(InputFile {
@@ -920,7 +1001,6 @@ impl Job for FramesJob {
                     xxh3,
                 });
             }
-            ctx.add_items(v.frames.len() as u64);
         }
         let mut w = jobs::unit_shard_writer(
             &self.out,

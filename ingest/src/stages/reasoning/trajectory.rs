@@ -137,7 +137,7 @@ impl Scene {
             .collect()
     }
 
-    /// The true path from chunk position `i`, when it can be asked about.
+    /// The true path from frame `f0`, when it can be asked about.
     fn truth(&self, arm: usize, f0: i64) -> Option<Path2> {
         let path = self.project(f0, &self.walk(arm, f0, 1)?)?;
         let travel = path.iter().map(|p| dist(p, &path[0])).fold(0.0, f64::max);

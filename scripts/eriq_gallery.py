@@ -4,7 +4,7 @@ scripts/eriq_gen.sh).
 
 Frames: LeRobot mp4 (AV1) with PyAV, decoding up to the referenced frame
 index and checking that frame's time against index / fps; bridge RLDS images
-from the TFRecord record and step the reference names (the TFRecord and
+from the TFRecord record, camera and step the reference names (the TFRecord and
 tf.train.Example readers of tests/python/rlds_reference.py). Only questions
 whose every frame exists are shown (the G1 dataset publishes two videos).
 """
@@ -55,9 +55,9 @@ def video_frame(path: Path, index: int) -> Image.Image:
 
 
 def rlds_frame(root: Path, ref: str, index: int) -> Image.Image:
-    file, record = ref.split("#")
+    file, record, feature = ref.split("#")
     ex = ns["example"](ns["tfrecords"](root / file)[int(record)])
-    kind, images = ex["steps/observation/image_0"]
+    kind, images = ex[feature]
     return Image.open(io.BytesIO(images[index])).convert("RGB")
 
 

@@ -62,7 +62,8 @@ pub fn cmd_ingest_vqa(a: &IngestVqaArgs) -> Result<ExitCode> {
 #[derive(Args)]
 pub struct FramesArgs {
     /// A vqa or action_chunks dataset whose `<video>#frame=<N>` references
-    /// are decoded.
+    /// are decoded, or ERIQ benchmark files (a `.json` file, or a folder of
+    /// them such as make-eriq's OUT/eriq) whose records' `image` entries are.
     #[arg(long)]
     from: PathBuf,
     /// Where the referenced videos are (the chunk dataset's source root).

@@ -142,3 +142,62 @@ fn a_mixed_stream_hands_back_the_extracted_frames() {
     assert!(c.status.success(), "{}", text(&c));
     println!("{}", String::from_utf8_lossy(&c.stdout).trim());
 }
+
+#[test]
+fn eriq_benchmark_images_are_the_frames_pyav_decodes() {
+    // make-eriq's held-out files name their images by reference; frames
+    // takes the folder of ERIQ JSON files as input and extracts every
+    // distinct one (episode 3's video is not published: those fail).
+    let t = tempfile::tempdir().unwrap();
+    let chunks = chunks(t.path());
+    let mc = t.path().join("mc");
+    let o = run(&[
+        "make-eriq",
+        "--chunks",
+        chunks.to_str().unwrap(),
+        "--out",
+        mc.to_str().unwrap(),
+        "--eval-fraction",
+        "0.9",
+    ]);
+    assert!(o.status.success(), "{}", text(&o));
+    let mut refs = std::collections::BTreeSet::new();
+    let mut records = 0;
+    for f in std::fs::read_dir(mc.join("eriq")).unwrap() {
+        let f = f.unwrap().path();
+        if f.extension().is_some_and(|e| e == "json") {
+            let v: serde_json::Value = serde_json::from_slice(&std::fs::read(&f).unwrap()).unwrap();
+            for q in v.as_array().unwrap() {
+                records += 1;
+                for i in q["image"].as_array().unwrap() {
+                    refs.insert(i.as_str().unwrap().to_string());
+                }
+            }
+        }
+    }
+    let out = t.path().join("images");
+    let o = frames(&mc.join("eriq"), &out);
+    assert!(matches!(o.status.code(), Some(0 | 2)), "{}", text(&o));
+    let m: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("manifest.json")).unwrap()).unwrap();
+    let a = &m["attrs"];
+    assert_eq!(
+        (&a["source_kind"], &a["source"]["rows"]),
+        (&serde_json::json!("eriq"), &serde_json::json!(records))
+    );
+    let (images, skipped) = (
+        a["images"].as_u64().unwrap(),
+        a["skipped"].as_u64().unwrap(),
+    );
+    assert_eq!(images + skipped, refs.len() as u64, "{a}");
+    assert!(images > 0, "{a}");
+    assert_eq!(o.status.code(), Some(if skipped > 0 { 2 } else { 0 }));
+    let c = std::process::Command::new(python())
+        .arg(repo().join("tests/python/check_frames.py"))
+        .args([&out, &g1()])
+        .arg("448")
+        .output()
+        .unwrap();
+    assert!(c.status.success(), "{}", text(&c));
+    println!("{}", String::from_utf8_lossy(&c.stdout).trim());
+}

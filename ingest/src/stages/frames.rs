@@ -88,7 +88,10 @@ struct UnitData {
 /// `pipeline frames` as a job: one unit per `files_per_unit` video files.
 pub struct FramesJob {
     input: PathBuf,
-    input_kind: RecordKind,
+    /// The input's record kind, or `eriq` (benchmark JSON files).
+    input_kind: String,
+    /// The ERIQ files read, when the input is a benchmark.
+    eriq: Vec<PathBuf>,
     input_ref: DatasetRef,
     out: PathBuf,
     opts: FramesOptions,
@@ -106,6 +109,20 @@ impl FramesJob {
             ));
         }
         let decoder = ffmpeg_version(&opts.ffmpeg)?;
+        let eriq = eriq_files(input)?;
+        if !eriq.is_empty() {
+            if opts.dataset.is_some() {
+                return Err(IngestError::config(
+                    "dataset",
+                    "--dataset picks a source of a chunk dataset; ERIQ files' images all \
+                     resolve under the one --video-root",
+                ));
+            }
+            let (refs, rows, xxh3) = eriq_refs(&eriq)?;
+            let mut job = Self::new(input, "eriq", refs, rows, xxh3, out, opts, decoder);
+            job.eriq = eriq;
+            return Ok(job);
+        }
         let m = shards::Manifest::load(input)?;
         let (refs, rows, manifest_xxh3) = match m.kind {
             RecordKind::Vqa if opts.dataset.is_some() => {
@@ -121,15 +138,41 @@ impl FramesJob {
                 return Err(IngestError::meta(
                     input,
                     format!(
-                        "{other} datasets reference no frames: give a vqa or action_chunks dataset"
+                        "{other} datasets reference no frames: give a vqa or action_chunks \
+                         dataset, or ERIQ benchmark files"
                     ),
                 ))
             }
         };
+        let kind = m.kind.to_string();
+        Ok(Self::new(
+            input,
+            &kind,
+            refs,
+            rows,
+            manifest_xxh3,
+            out,
+            opts,
+            decoder,
+        ))
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn new(
+        input: &Path,
+        kind: &str,
+        refs: Vec<String>,
+        rows: u64,
+        manifest_xxh3: String,
+        out: &Path,
+        opts: FramesOptions,
+        decoder: String,
+    ) -> Self {
         let (videos, not_video) = group(refs);
-        Ok(FramesJob {
+        FramesJob {
             input: input.to_path_buf(),
-            input_kind: m.kind,
+            input_kind: kind.to_string(),
+            eriq: Vec::new(),
             input_ref: DatasetRef {
                 path: input.display().to_string(),
                 manifest_xxh3,
@@ -140,7 +183,7 @@ impl FramesJob {
             videos,
             not_video,
             decoder,
-        })
+        }
     }
 
     fn decode_file(
@@ -192,6 +235,69 @@ impl FramesJob {
             }
         }
     }
+}
+
+/// ERIQ benchmark files to read: `input` itself when it is a `.json` file,
+/// every `*.json` of a folder without a shard manifest (what
+/// `pipeline make-eriq` writes to `OUT/eriq`), else none.
+fn eriq_files(input: &Path) -> Result<Vec<PathBuf>, IngestError> {
+    if input.is_file() {
+        let json = input.extension().is_some_and(|e| e == "json");
+        return Ok(if json {
+            vec![input.to_path_buf()]
+        } else {
+            Vec::new()
+        });
+    }
+    if !input.is_dir() || input.join(shards::MANIFEST_FILE).exists() {
+        return Ok(Vec::new());
+    }
+    let mut files = Vec::new();
+    for e in std::fs::read_dir(input).map_err(|e| IngestError::io(input, e))? {
+        let p = e.map_err(|e| IngestError::io(input, e))?.path();
+        if p.extension().is_some_and(|e| e == "json") && p.is_file() {
+            files.push(p);
+        }
+    }
+    files.sort();
+    Ok(files)
+}
+
+/// The `image` entries of every record of ERIQ benchmark files, the record
+/// count, and an xxh3 over the files' bytes in order (what the images were
+/// made from).
+fn eriq_refs(files: &[PathBuf]) -> Result<(Vec<String>, u64, String), IngestError> {
+    let (mut refs, mut rows) = (Vec::new(), 0u64);
+    let mut h = xxhash_rust::xxh3::Xxh3::new();
+    for f in files {
+        let bytes = std::fs::read(f).map_err(|e| IngestError::io(f, e))?;
+        h.update(&bytes);
+        let v: Value = serde_json::from_slice(&bytes)
+            .map_err(|e| IngestError::meta(f, format!("not JSON: {e}")))?;
+        let records = v
+            .as_array()
+            .ok_or_else(|| IngestError::meta(f, "an ERIQ file is a JSON array of records"))?;
+        for (i, r) in records.iter().enumerate() {
+            let bad = |why: &str| IngestError::Record {
+                path: f.clone(),
+                record: i as u64,
+                episode: None,
+                reason: why.to_string(),
+            };
+            let images = match r.get("image") {
+                None => continue,
+                Some(Value::String(one)) => vec![one.as_str()],
+                Some(Value::Array(list)) => list
+                    .iter()
+                    .map(|x| x.as_str().ok_or_else(|| bad("`image` holds a non-string")))
+                    .collect::<Result<_, _>>()?,
+                Some(_) => return Err(bad("`image` is neither a string nor a list")),
+            };
+            refs.extend(images.into_iter().map(str::to_string));
+            rows += 1;
+        }
+    }
+    Ok((refs, rows, format!("{:016x}", h.digest())))
 }
 
 fn vqa_refs(dir: &Path) -> Result<(Vec<String>, u64, String), IngestError> {
@@ -947,7 +1053,7 @@ impl Job for FramesJob {
 
     fn config(&self) -> Value {
         json!({
-            "input": {"path": self.input.display().to_string(), "kind": self.input_kind.to_string(),
+            "input": {"path": self.input.display().to_string(), "kind": self.input_kind,
                       "manifest_xxh3": self.input_ref.manifest_xxh3},
             "video_root": self.opts.video_root.display().to_string(),
             "max_side": self.opts.max_side,
@@ -1044,7 +1150,7 @@ impl Job for FramesJob {
         ImagesAttrs {
             images_format: 1,
             source: self.input_ref.clone(),
-            source_kind: self.input_kind.to_string(),
+            source_kind: self.input_kind.clone(),
             video_root: self.opts.video_root.display().to_string(),
             decode: json!({"max_side": self.opts.max_side, "jpeg_quality": self.opts.quality,
                            "decoder": self.decoder}),
@@ -1055,15 +1161,21 @@ impl Job for FramesJob {
             failed_units: jobs::failed_units_attr(failed),
         }
         .write_into(&mut m);
-        let (mb, mx) = shards::fsio::file_xxh3(&self.input.join(shards::MANIFEST_FILE))?;
-        inputs.insert(
-            0,
-            InputFile {
-                path: "source/manifest.json".into(),
-                bytes: mb,
-                xxh3: mx,
-            },
-        );
+        // What the references were read from: the input's manifest, or
+        // each ERIQ file.
+        let read: Vec<PathBuf> = match self.eriq.is_empty() {
+            true => vec![self.input.join(shards::MANIFEST_FILE)],
+            false => self.eriq.clone(),
+        };
+        for (k, f) in read.iter().enumerate() {
+            let (bytes, xxh3) = shards::fsio::file_xxh3(f)?;
+            let name = f
+                .file_name()
+                .map(|n| n.to_string_lossy())
+                .unwrap_or_default();
+            let path = format!("source/{name}");
+            inputs.insert(k, InputFile { path, bytes, xxh3 });
+        }
         m.provenance = jobs::provenance(&self.config(), inputs);
         m.store(&self.out)?;
         Ok(())

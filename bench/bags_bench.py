@@ -26,15 +26,11 @@ import tempfile
 import time
 from pathlib import Path
 
-import numpy as np
-import pyarrow as pa
-import pyarrow.parquet as pq
-from rosbags.highlevel import AnyReader
-
 ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT / "bench"))
+from rosbags_reference import FPS, H, JOINTS, reference  # noqa: E402
+
 PIPELINE, N = sys.argv[1], int(sys.argv[2])
-H, FPS, S = 30, 50.0, 49
-JOINTS = [f"panda_joint{i}" for i in range(1, 8)]
 
 
 def config(bag: Path, tmp: Path) -> Path:
@@ -75,33 +71,7 @@ def native(bag: Path, tmp: Path, command: str) -> float:
 
 
 def python_reference(bag: Path, tmp: Path, write: bool) -> float:
-    t = time.perf_counter()
-    times, rows = [], []
-    with AnyReader([bag]) as r:
-        conns = [c for c in r.connections if c.topic == "/franka/joint_states"]
-        for c, log_time, raw in r.messages(connections=conns):
-            msg = r.deserialize(raw, c.msgtype)
-            idx = [list(msg.name).index(j) for j in JOINTS]
-            times.append(log_time * 1e-9)
-            rows.append(np.asarray(msg.position)[idx])
-    ts, vals = np.asarray(times), np.asarray(rows)
-    grid = ts[0] + np.arange(int(np.floor((ts[-1] - ts[0]) * FPS + 1e-9)) + 1) / FPS
-    res = np.stack([np.interp(grid, ts, vals[:, d]) for d in range(vals.shape[1])], axis=1)
-    q01, q99 = np.quantile(res, 0.01, axis=0), np.quantile(res, 0.99, axis=0)
-    if not write:
-        return time.perf_counter() - t
-    norm = np.zeros((len(grid), S), dtype=np.float32)
-    norm[:, 7:14] = (res - q01) / np.where(q99 > q01, q99 - q01, 1) * 2 - 1  # right_arm.0-6
-    idx = np.minimum(np.arange(len(grid))[:, None] + np.arange(H)[None, :], len(grid) - 1)
-    chunks = norm[idx].reshape(len(grid), H * S)
-    table = pa.table({
-        "episode_index": pa.array(np.zeros(len(grid), dtype=np.int64)),
-        "start_frame": pa.array(np.arange(len(grid), dtype=np.int64)),
-        "actions": pa.FixedSizeListArray.from_arrays(pa.array(chunks.reshape(-1)), H * S),
-    })
-    pq.write_table(table, tmp / "reference.parquet", compression="zstd", compression_level=3,
-                   row_group_size=1024)
-    return time.perf_counter() - t
+    return reference(bag, tmp, write)
 
 
 def pyo3(bag: Path) -> float:

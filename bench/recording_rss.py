@@ -14,7 +14,9 @@ runs on the same bag, side by side, then the bag is deleted.
 
 Usage: recording_rss.py WORK_DIR SIZES_GB BIN [BIN ...]
   SIZES_GB  comma-separated, e.g. 1,4,10 or 1:ros1,1:sqlite3
-  BIN       a pipeline binary, or NAME=PATH to label it
+  BIN       a pipeline binary, or NAME=PATH to label it, or `rosbags`: the
+            rosbags + numpy + pyarrow reference (bench/rosbags_reference.py)
+            on the same recording, end to end into one chunk shard
 Prints a table and writes WORK_DIR/recording_rss.json.
 """
 import json
@@ -26,6 +28,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pyarrow.parquet as pq
 from rosbags.rosbag1 import Writer as Writer1
 from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.typesys import Stores, get_typestore
@@ -130,9 +133,14 @@ def main():
         for name, path in labelled:
             out = work / "out"
             shutil.rmtree(out, ignore_errors=True)
-            rss, secs = measured([path, "ingest", "--config", str(cfg), "--out", str(out),
-                                  "--no-progress"])
-            chunks = json.loads((out / "manifest.json").read_text())["total_rows"]
+            if path == "rosbags":
+                rss, secs = measured([sys.executable, str(Path(__file__).parent / "rosbags_reference.py"),
+                                      str(bag), str(out)])
+                chunks = pq.read_metadata(out / "reference.parquet").num_rows
+            else:
+                rss, secs = measured([path, "ingest", "--config", str(cfg), "--out", str(out),
+                                      "--no-progress"])
+                chunks = json.loads((out / "manifest.json").read_text())["total_rows"]
             rows.append({"binary": name, "container": container, "bag_gib": round(size / 2**30, 3),
                          "joint_states": n_joint, "peak_rss_mib": round(rss, 1),
                          "seconds": round(secs, 2), "chunks": chunks})

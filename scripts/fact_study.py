@@ -149,6 +149,9 @@ RUNS.update({
     "long-s3-flat-wd0.1": ("long-s3-flat with weight decay 0.1 (was 0.01)",
                            {**S3, **LONG, "model.query_from_chunk": True,
                             "train.weight_decay": 0.1}),
+    "long-s3-flat-wd0.3": ("long-s3-flat with weight decay 0.3 (was 0.01)",
+                           {**S3, **LONG, "model.query_from_chunk": True,
+                            "train.weight_decay": 0.3}),
 })
 
 

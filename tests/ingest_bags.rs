@@ -111,6 +111,68 @@ fn one_recording_in_three_containers_gives_identical_chunks() {
 }
 
 #[test]
+fn later_passes_replay_the_kept_episodes_instead_of_the_recording() {
+    let t = tempfile::tempdir().unwrap();
+    let dir = t.path().join("recordings");
+    std::fs::create_dir_all(&dir).unwrap();
+    let rec = dir.join("franka_ros1.bag");
+    std::fs::copy(bags().join("generated/franka_ros1.bag"), &rec).unwrap();
+    let cfg = config_from(
+        t.path(),
+        "bag-franka.toml",
+        &[(
+            &format!("\"{}/tests/data/bags/generated\"", repo().display()),
+            &format!("{:?}", dir.display().to_string()),
+        )],
+    );
+    let out = t.path().join("out");
+    assert!(ingest(&cfg, &out, &[]).status.success());
+    let want = shard_bytes(&out);
+    let kept = out.join("_jobs/stats/episodes/u000000.bin");
+    assert!(kept.exists());
+    // Redo only the chunk pass, over a recording whose message bytes are
+    // now damaged (a fresh ingest of it fails): it reads the kept
+    // episodes, so the chunks are the ones of the intact recording.
+    let mut b = std::fs::read(&rec).unwrap();
+    let n = b.len();
+    for k in (n * 3 / 10..n * 6 / 10).step_by(97) {
+        b[k] ^= 0x55;
+    }
+    std::fs::write(&rec, &b).unwrap();
+    let fresh = ingest(&cfg, &t.path().join("fresh"), &[]);
+    assert_eq!(fresh.status.code(), Some(2), "{}", text(&fresh));
+    let redo_chunks = || {
+        std::fs::remove_dir_all(out.join("_jobs/chunks")).unwrap();
+        for (name, _) in shard_bytes(&out) {
+            if name.ends_with(".parquet") {
+                std::fs::remove_file(out.join(name)).unwrap();
+            }
+        }
+        std::fs::remove_file(out.join("manifest.json")).unwrap();
+        ingest(&cfg, &out, &[])
+    };
+    let o = redo_chunks();
+    assert!(o.status.success(), "{}", text(&o));
+    assert!(text(&o).contains("ingest.chunks: 1 units planned, 0 already done, 1 ran"));
+    assert_eq!(shard_bytes(&out), want);
+    // A damaged kept file is not trusted: the pass reads the recording
+    // (intact again) and says so.
+    std::fs::copy(bags().join("generated/franka_ros1.bag"), &rec).unwrap();
+    let mut k = std::fs::read(&kept).unwrap();
+    let mid = k.len() / 2;
+    k[mid] ^= 1;
+    std::fs::write(&kept, &k).unwrap();
+    let o = redo_chunks();
+    assert!(o.status.success(), "{}", text(&o));
+    assert!(
+        text(&o).contains("checksum mismatch: reading the source again"),
+        "{}",
+        text(&o)
+    );
+    assert_eq!(shard_bytes(&out), want);
+}
+
+#[test]
 fn a_bad_recording_fails_its_unit_and_the_others_are_ingested() {
     let t = tempfile::tempdir().unwrap();
     let dir = t.path().join("recordings");

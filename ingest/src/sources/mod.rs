@@ -359,6 +359,13 @@ pub trait Source: Send + Sync {
     fn meta_inputs(&self) -> Result<Vec<InputFile>, IngestError>;
     /// Every selected episode, sorted by index.
     fn episodes(&self) -> &[EpisodeRef];
+    /// Whether its episodes are a small fraction of the bytes they are read
+    /// from (a recording's mapped topics beside its camera messages), so
+    /// ingest keeps them between passes instead of reading the files again
+    /// (`stages::episode_cache`).
+    fn keep_between_passes(&self) -> bool {
+        false
+    }
     /// Read these episodes (a subset of `episodes()`), calling `sink` for each
     /// in the given order, and record each data file read in `inputs`.
     fn read(

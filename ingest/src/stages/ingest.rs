@@ -23,6 +23,7 @@ use records::slots::{self, SlotTable};
 use records::stats::{Field, StatsFile, STATS_FILE};
 use records::JOBS_DIR;
 
+use super::episode_cache;
 use crate::sources::{merge_counts, open_source, EpisodeRef, ReadCounts, Source};
 use crate::transform::chunking::{ChunkScratch, UnifiedEpisode};
 use crate::transform::stats::{Refinement, StatsAcc, Targets};
@@ -216,25 +217,32 @@ impl Job for StatsJob<'_> {
         let mut inputs = Vec::new();
         let mut frames = 0u64;
         let (aslots, sslots) = (&self.plan.action_slots[si], &self.plan.state_slots[si]);
-        src.read(&eps, &mut inputs, &mut |ep| {
-            acc.push_frames(
-                src.embodiment(),
-                Field::Action,
-                &ep.action,
-                ep.action_dim,
-                aslots,
-            );
-            acc.push_frames(
-                src.embodiment(),
-                Field::State,
-                &ep.state,
-                ep.state_dim,
-                sslots,
-            );
-            frames += ep.frames() as u64;
-            ctx.add_items(ep.frames() as u64);
-            Ok(())
-        })
+        episode_cache::read(
+            &self.plan.out,
+            unit.id,
+            src.as_ref(),
+            &eps,
+            &mut inputs,
+            &mut |ep| {
+                acc.push_frames(
+                    src.embodiment(),
+                    Field::Action,
+                    &ep.action,
+                    ep.action_dim,
+                    aslots,
+                );
+                acc.push_frames(
+                    src.embodiment(),
+                    Field::State,
+                    &ep.state,
+                    ep.state_dim,
+                    sslots,
+                );
+                frames += ep.frames() as u64;
+                ctx.add_items(ep.frames() as u64);
+                Ok(())
+            },
+        )
         .map_err(to_failure)?;
         let bytes = acc.encode();
         std::fs::create_dir_all(self.parts_dir())
@@ -270,9 +278,10 @@ impl Job for StatsJob<'_> {
         Ok(())
     }
     fn clear_outputs(&self) -> Result<(), JobError> {
-        let parts = self.parts_dir();
-        if parts.exists() {
-            std::fs::remove_dir_all(&parts).map_err(|e| JobError::io(&parts, e))?;
+        for dir in [self.parts_dir(), self.plan.job_dir(episode_cache::DIR)] {
+            if dir.exists() {
+                std::fs::remove_dir_all(&dir).map_err(|e| JobError::io(&dir, e))?;
+            }
         }
         jobs::remove_if_exists(&self.plan.out.join(MERGED_STATS))?;
         jobs::remove_if_exists(&self.plan.out.join(PASS1_INPUTS))?;
@@ -381,13 +390,20 @@ impl Job for QuantileJob<'_> {
         let mut frames = 0u64;
         let (aslots, sslots) = (&self.plan.action_slots[si], &self.plan.state_slots[si]);
         let (emb, t) = (src.embodiment(), &self.targets);
-        src.read(&eps, &mut inputs, &mut |ep| {
-            refined.push_frames(t, emb, Field::Action, &ep.action, ep.action_dim, aslots);
-            refined.push_frames(t, emb, Field::State, &ep.state, ep.state_dim, sslots);
-            frames += ep.frames() as u64;
-            ctx.add_items(ep.frames() as u64);
-            Ok(())
-        })
+        episode_cache::read(
+            &self.plan.out,
+            unit.id,
+            src.as_ref(),
+            &eps,
+            &mut inputs,
+            &mut |ep| {
+                refined.push_frames(t, emb, Field::Action, &ep.action, ep.action_dim, aslots);
+                refined.push_frames(t, emb, Field::State, &ep.state, ep.state_dim, sslots);
+                frames += ep.frames() as u64;
+                ctx.add_items(ep.frames() as u64);
+                Ok(())
+            },
+        )
         .map_err(to_failure)?;
         let bytes = refined.encode();
         std::fs::create_dir_all(self.parts_dir())
@@ -560,31 +576,38 @@ impl Job for ChunkJob<'_> {
         let mut counts = ReadCounts::new();
         let (mut n_eps, mut frames, mut rows) = (0u64, 0u64, 0u64);
         let write_err = |e: shards::ShardError| IngestError::Shards(e);
-        src.read(&eps, &mut inputs, &mut |ep| {
-            let uni = UnifiedEpisode::new(
-                src.name(),
-                src.embodiment(),
-                src.fps(),
-                table,
-                &ep,
-                &self.plan.action_slots[si],
-                &self.plan.state_slots[si],
-                &anorm,
-                snorm.as_ref(),
-            );
-            for s in uni.starts(cfg.chunk.stride) {
-                uni.push_chunk(&mut builder, cfg.chunk.horizon, s, &mut scratch);
-                if builder.len() == block {
-                    rows += builder.len() as u64;
-                    writer.write(&builder.finish()).map_err(write_err)?;
+        episode_cache::read(
+            &self.plan.out,
+            unit.id,
+            src.as_ref(),
+            &eps,
+            &mut inputs,
+            &mut |ep| {
+                let uni = UnifiedEpisode::new(
+                    src.name(),
+                    src.embodiment(),
+                    src.fps(),
+                    table,
+                    &ep,
+                    &self.plan.action_slots[si],
+                    &self.plan.state_slots[si],
+                    &anorm,
+                    snorm.as_ref(),
+                );
+                for s in uni.starts(cfg.chunk.stride) {
+                    uni.push_chunk(&mut builder, cfg.chunk.horizon, s, &mut scratch);
+                    if builder.len() == block {
+                        rows += builder.len() as u64;
+                        writer.write(&builder.finish()).map_err(write_err)?;
+                    }
                 }
-            }
-            n_eps += 1;
-            frames += ep.frames() as u64;
-            merge_counts(&mut counts, &ep.counts);
-            ctx.add_items(ep.frames() as u64);
-            Ok(())
-        })
+                n_eps += 1;
+                frames += ep.frames() as u64;
+                merge_counts(&mut counts, &ep.counts);
+                ctx.add_items(ep.frames() as u64);
+                Ok(())
+            },
+        )
         .map_err(to_failure)?;
         if !builder.is_empty() {
             rows += builder.len() as u64;

@@ -1,8 +1,10 @@
 //! The jobs of this crate: `pipeline ingest` (statistics, quantiles and
-//! chunk passes over one unit plan), `pipeline ingest-vqa` and
-//! `pipeline make-embodied-vqa`.
+//! chunk passes over one unit plan, recordings' episodes kept between
+//! them), `pipeline ingest-vqa`, `pipeline make-embodied-vqa`,
+//! `pipeline make-eriq` and `pipeline frames`.
 
 pub mod embodied;
+pub(crate) mod episode_cache;
 pub mod frames;
 pub mod ingest;
 pub mod reasoning;

@@ -729,6 +729,9 @@ fn typestore(distro: &str) -> Result<Box<dyn DefinitionSource + Send + Sync>, In
 }
 
 impl Source for BagSource {
+    fn keep_between_passes(&self) -> bool {
+        true
+    }
     fn info(&self) -> SourceInfo<'_> {
         SourceInfo {
             cfg: &self.cfg,

@@ -172,6 +172,78 @@ fn later_passes_replay_the_kept_episodes_instead_of_the_recording() {
     assert_eq!(shard_bytes(&out), want);
 }
 
+/// Every record of a dataset in manifest order, and its attrs.
+fn records_of(ds: &Path) -> (Vec<arrow_array::RecordBatch>, serde_json::Value) {
+    let d = shards::ShardDataset::open(ds).unwrap();
+    let rows = d.iter().map(|b| b.unwrap()).collect();
+    (rows, manifest(ds)["attrs"].clone())
+}
+
+#[test]
+fn a_recording_split_into_ranges_gives_the_records_of_one_unit_and_survives_a_crash() {
+    let t = tempfile::tempdir().unwrap();
+    let one = config_from(t.path(), "bag-franka.toml", &[]);
+    let text_of = std::fs::read_to_string(&one).unwrap();
+    // 20 start frames per chunk unit: the recording's two episodes (105
+    // frames) become 6 range units.
+    let ranged = t.path().join("ranged.toml");
+    let at = text_of.find("[[sources]]").unwrap();
+    let cfg = format!(
+        "{}[units]\nframes_per_unit = 20\n\n{}",
+        &text_of[..at],
+        &text_of[at..]
+    );
+    std::fs::write(&ranged, cfg).unwrap();
+    let (a, b) = (t.path().join("one"), t.path().join("ranged"));
+    assert!(ingest(&one, &a, &[]).status.success());
+    let o = ingest(&ranged, &b, &[]);
+    assert!(o.status.success(), "{}", text(&o));
+    assert!(
+        text(&o).contains("ingest.chunks: 6 units planned"),
+        "{}",
+        text(&o)
+    );
+    let (ra, aa) = records_of(&a);
+    let (rb, ab) = records_of(&b);
+    let cat = |r: &[arrow_array::RecordBatch]| {
+        arrow_select::concat::concat_batches(&r[0].schema(), r).unwrap()
+    };
+    assert_eq!(cat(&ra), cat(&rb), "records");
+    assert_eq!(aa, ab, "attrs (episodes, frames, read counts)");
+    assert_eq!(
+        std::fs::read(a.join("stats.json")).unwrap(),
+        std::fs::read(b.join("stats.json")).unwrap()
+    );
+    // Killed while publishing the third range's shard, then resumed: the
+    // files of the uninterrupted ranged run, byte for byte.
+    let c = t.path().join("crashed");
+    let o = job_command_env(&ranged, &c, ("PIPELINE_CRASH_AT", "shard.before_publish:3"));
+    assert!(!o.status.success(), "the crash point was not reached");
+    let o = ingest(&ranged, &c, &[]);
+    assert!(o.status.success(), "{}", text(&o));
+    assert!(
+        text(&o).contains("ingest.chunks: 6 units planned, 2 already done, 4 ran"),
+        "{}",
+        text(&o)
+    );
+    assert_eq!(dataset_files(&c), dataset_files(&b));
+}
+
+fn job_command_env(cfg: &Path, out: &Path, env: (&str, &str)) -> std::process::Output {
+    pipeline()
+        .args([
+            "ingest",
+            "--config",
+            cfg.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+        ])
+        .arg("--no-progress")
+        .env(env.0, env.1)
+        .output()
+        .unwrap()
+}
+
 #[test]
 fn a_bad_recording_fails_its_unit_and_the_others_are_ingested() {
     let t = tempfile::tempdir().unwrap();

@@ -178,7 +178,9 @@ impl Default for ChunkConfig {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct UnitConfig {
-    /// Episodes are grouped into work units of about this many frames.
+    /// Episodes are grouped into work units of about this many frames; the
+    /// chunk pass of a recording longer than this is split into ranges of
+    /// this many chunk starts.
     pub frames_per_unit: u64,
 }
 

@@ -33,6 +33,9 @@ const MERGED_STATS: &str = "_jobs/stats/merged.bin";
 /// Per unit, the input files the statistics pass read (size and xxh3): the
 /// quantile pass must read the same bytes.
 const PASS1_INPUTS: &str = "_jobs/stats/inputs.json";
+/// Per unit, each episode's index and frame count as the statistics pass
+/// read them: where the chunk pass may split a long recording.
+const PASS1_EPISODES: &str = "_jobs/stats/episodes.json";
 
 /// The `inputs` a unit recorded in its marker.
 fn unit_inputs(d: &UnitRecord) -> Result<Vec<InputFile>, JobError> {
@@ -216,6 +219,7 @@ impl Job for StatsJob<'_> {
         let mut acc = StatsAcc::default();
         let mut inputs = Vec::new();
         let mut frames = 0u64;
+        let mut read: Vec<(i64, u64)> = Vec::new();
         let (aslots, sslots) = (&self.plan.action_slots[si], &self.plan.state_slots[si]);
         episode_cache::read(
             &self.plan.out,
@@ -239,6 +243,7 @@ impl Job for StatsJob<'_> {
                     sslots,
                 );
                 frames += ep.frames() as u64;
+                read.push((ep.index, ep.frames() as u64));
                 ctx.add_items(ep.frames() as u64);
                 Ok(())
             },
@@ -258,12 +263,13 @@ impl Job for StatsJob<'_> {
             }],
             rows: eps.len() as u64,
             items: frames,
-            data: json!({ "inputs": inputs }),
+            data: json!({ "inputs": inputs, "episodes": read }),
         })
     }
     fn commit(&self, done: &[UnitRecord], _failed: &[ErrorRecord]) -> Result<(), JobError> {
         let mut all = StatsAcc::default();
         let mut inputs: BTreeMap<u32, Vec<InputFile>> = BTreeMap::new();
+        let mut episodes: BTreeMap<u32, Value> = BTreeMap::new();
         for d in done {
             let path = self.plan.out.join(&d.output.files[0].path);
             let bytes = std::fs::read(&path).map_err(|e| JobError::io(&path, e))?;
@@ -271,9 +277,12 @@ impl Job for StatsJob<'_> {
                 StatsAcc::decode(&bytes, &path).map_err(|e| JobError::Commit(e.to_string()))?;
             all.merge(&part);
             inputs.insert(d.unit, unit_inputs(d)?);
+            episodes.insert(d.unit, d.output.data["episodes"].clone());
         }
         let json = serde_json::to_vec(&inputs).expect("inputs serialize");
         shards::fsio::write_atomic(&self.plan.out.join(PASS1_INPUTS), &json)?;
+        let json = serde_json::to_vec(&episodes).expect("episodes serialize");
+        shards::fsio::write_atomic(&self.plan.out.join(PASS1_EPISODES), &json)?;
         shards::fsio::write_atomic(&self.plan.out.join(MERGED_STATS), &all.encode())?;
         Ok(())
     }
@@ -285,6 +294,7 @@ impl Job for StatsJob<'_> {
         }
         jobs::remove_if_exists(&self.plan.out.join(MERGED_STATS))?;
         jobs::remove_if_exists(&self.plan.out.join(PASS1_INPUTS))?;
+        jobs::remove_if_exists(&self.plan.out.join(PASS1_EPISODES))?;
         jobs::remove_if_exists(&self.plan.out.join(STATS_FILE))
     }
 }
@@ -477,6 +487,104 @@ pub struct ChunkJob<'a> {
     /// Units whose statistics failed in the statistics pass: their chunks
     /// are skipped (their data is not in the statistics).
     stats_failed: BTreeMap<u32, ErrorRecord>,
+    /// The pass's units: the statistics units, long episodes of sources
+    /// that keep their episodes split into ranges of start frames.
+    units: Vec<UnitSpec>,
+}
+
+/// What a chunk unit writes: the chunks of one statistics unit, or of one
+/// range of start frames of one of its episodes.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+struct ChunkPart {
+    stats_unit: u32,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    range: Option<StartRange>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+struct StartRange {
+    episode: i64,
+    from: usize,
+    to: usize,
+}
+
+impl ChunkPart {
+    fn of(unit: &UnitSpec) -> Result<ChunkPart, UnitFailure> {
+        serde_json::from_value(unit.payload.clone())
+            .map_err(|e| UnitFailure::new(format!("bad unit payload: {e}")))
+    }
+
+    /// The start frames of episode `index` (of `frames` frames) this unit
+    /// writes, or `None` for an episode it does not write.
+    fn starts(&self, index: i64, frames: usize) -> Option<std::ops::Range<usize>> {
+        match &self.range {
+            None => Some(0..frames.max(1)),
+            Some(r) if r.episode == index => Some(r.from..r.to),
+            Some(_) => None,
+        }
+    }
+}
+
+/// The chunk pass's units. A statistics unit of a source that keeps its
+/// episodes (a recording, read once) whose episodes have more than
+/// `frames_per_unit` frames becomes one unit per range of that many start
+/// frames, so one long recording's chunks are written by every worker and a
+/// crash loses at most a range; replaying the kept episodes makes that
+/// cheap. The records are those of one unit, in the same order. Frame
+/// counts come from the statistics pass (`PASS1_EPISODES`); without them
+/// (statistics taken from another dataset) nothing is split.
+fn chunk_units(plan: &IngestPlan) -> Result<Vec<UnitSpec>, IngestError> {
+    let path = plan.out.join(PASS1_EPISODES);
+    let read: BTreeMap<u32, Vec<(i64, u64)>> = match std::fs::read(&path) {
+        _ if plan.cfg.stats_from.is_some() => BTreeMap::new(),
+        Ok(b) => serde_json::from_slice(&b).map_err(|e| {
+            IngestError::meta(
+                &path,
+                format!("not the statistics pass's episode list: {e}"),
+            )
+        })?,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => BTreeMap::new(),
+        Err(e) => return Err(IngestError::io(&path, e)),
+    };
+    let per = plan.cfg.units.frames_per_unit as usize;
+    let mut units = Vec::new();
+    for u in &plan.units {
+        let keeps = serde_json::from_value::<UnitPayload>(u.payload.clone())
+            .ok()
+            .and_then(|p| plan.sources.get(p.source))
+            .is_some_and(|s| s.keep_between_passes());
+        let episodes = read.get(&u.id).filter(|_| keeps);
+        let long = episodes.is_some_and(|e| e.iter().any(|&(_, n)| n as usize > per));
+        let part = |range| ChunkPart {
+            stats_unit: u.id,
+            range,
+        };
+        if !long {
+            units.push((u.label.clone(), u.weight, part(None)));
+            continue;
+        }
+        for &(episode, n) in episodes.expect("long implies read") {
+            let n = (n as usize).max(1);
+            for from in (0..n).step_by(per) {
+                // The last range is open: it takes whatever follows.
+                let last = from + per >= n;
+                let to = if last { usize::MAX } else { from + per };
+                let label = format!("{} episode {episode} starts {from}-", u.label);
+                let weight = (n.min(from + per) - from) as u64;
+                units.push((label, weight, part(Some(StartRange { episode, from, to }))));
+            }
+        }
+    }
+    Ok(units
+        .into_iter()
+        .enumerate()
+        .map(|(id, (label, weight, part))| UnitSpec {
+            id: id as u32,
+            label,
+            weight,
+            payload: serde_json::to_value(part).expect("payload serializes"),
+        })
+        .collect())
 }
 
 #[derive(Debug, Serialize, Deserialize)]
@@ -531,13 +639,15 @@ impl Job for ChunkJob<'_> {
         self.plan.out.clone()
     }
     fn plan(&self) -> Result<Vec<UnitSpec>, JobError> {
-        Ok(self.plan.units.clone())
+        Ok(self.units.clone())
     }
     fn run_unit(&self, unit: &UnitSpec, ctx: &UnitContext) -> Result<UnitOutput, UnitFailure> {
-        if let Some(f) = self.skipped(unit.id) {
+        let part = ChunkPart::of(unit)?;
+        if let Some(f) = self.skipped(part.stats_unit) {
             return Err(f);
         }
-        let (si, eps) = self.plan.unit_episodes(unit)?;
+        let stats_unit = &self.plan.units[part.stats_unit as usize];
+        let (si, eps) = self.plan.unit_episodes(stats_unit)?;
         let src = &self.plan.sources[si];
         let cfg = &self.plan.cfg;
         let table = self.plan.table;
@@ -578,11 +688,14 @@ impl Job for ChunkJob<'_> {
         let write_err = |e: shards::ShardError| IngestError::Shards(e);
         episode_cache::read(
             &self.plan.out,
-            unit.id,
+            part.stats_unit,
             src.as_ref(),
             &eps,
             &mut inputs,
             &mut |ep| {
+                let Some(starts) = part.starts(ep.index, ep.frames()) else {
+                    return Ok(());
+                };
                 let uni = UnifiedEpisode::new(
                     src.name(),
                     src.embodiment(),
@@ -594,17 +707,22 @@ impl Job for ChunkJob<'_> {
                     &anorm,
                     snorm.as_ref(),
                 );
-                for s in uni.starts(cfg.chunk.stride) {
+                let in_range = |s: &usize| starts.contains(s);
+                for s in uni.starts(cfg.chunk.stride).filter(in_range) {
                     uni.push_chunk(&mut builder, cfg.chunk.horizon, s, &mut scratch);
                     if builder.len() == block {
                         rows += builder.len() as u64;
                         writer.write(&builder.finish()).map_err(write_err)?;
                     }
                 }
-                n_eps += 1;
-                frames += ep.frames() as u64;
-                merge_counts(&mut counts, &ep.counts);
-                ctx.add_items(ep.frames() as u64);
+                // An episode split into ranges is counted by its first one.
+                if starts.start == 0 {
+                    n_eps += 1;
+                    frames += ep.frames() as u64;
+                    merge_counts(&mut counts, &ep.counts);
+                }
+                let written = starts.end.min(ep.frames()).saturating_sub(starts.start);
+                ctx.add_items(written as u64);
                 Ok(())
             },
         )
@@ -651,10 +769,13 @@ impl Job for ChunkJob<'_> {
         for d in done {
             let data: ChunkUnitData = serde_json::from_value(d.output.data.clone())
                 .map_err(|e| JobError::Commit(format!("unit {}: {e}", d.unit)))?;
-            if let Some(unit) = self.plan.units.iter().find(|u| u.id == d.unit) {
+            if let Some(unit) = self.units.iter().find(|u| u.id == d.unit) {
+                let part = ChunkPart::of(unit)
+                    .map_err(|e| JobError::Commit(format!("unit {}: {e}", d.unit)))?;
+                let stats_unit = &self.plan.units[part.stats_unit as usize];
                 let (si, _) = self
                     .plan
-                    .unit_episodes(unit)
+                    .unit_episodes(stats_unit)
                     .map_err(|e| JobError::Commit(format!("unit {}: {e}", d.unit)))?;
                 merge_counts(&mut counts[si], &data.counts);
             }
@@ -829,6 +950,7 @@ pub fn ingest(
         stats,
         stats_xxh3: shards::xxh3_hex(&bytes),
         stats_failed,
+        units: chunk_units(plan)?,
     };
     // New statistics invalidate every chunk, but they are derived data, not
     // a config change.

@@ -535,7 +535,8 @@ impl ChunkPart {
 /// (statistics taken from another dataset) nothing is split.
 fn chunk_units(plan: &IngestPlan) -> Result<Vec<UnitSpec>, IngestError> {
     let path = plan.out.join(PASS1_EPISODES);
-    let read: BTreeMap<u32, Vec<(i64, u64)>> = match std::fs::read(&path) {
+    // A unit of an older statistics pass has no list (null): not split.
+    let read: BTreeMap<u32, Option<Vec<(i64, u64)>>> = match std::fs::read(&path) {
         _ if plan.cfg.stats_from.is_some() => BTreeMap::new(),
         Ok(b) => serde_json::from_slice(&b).map_err(|e| {
             IngestError::meta(
@@ -553,7 +554,7 @@ fn chunk_units(plan: &IngestPlan) -> Result<Vec<UnitSpec>, IngestError> {
             .ok()
             .and_then(|p| plan.sources.get(p.source))
             .is_some_and(|s| s.keep_between_passes());
-        let episodes = read.get(&u.id).filter(|_| keeps);
+        let episodes = read.get(&u.id).and_then(Option::as_ref).filter(|_| keeps);
         let long = episodes.is_some_and(|e| e.iter().any(|&(_, n)| n as usize > per));
         let part = |range| ChunkPart {
             stats_unit: u.id,

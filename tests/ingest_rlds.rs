@@ -248,6 +248,28 @@ fn bridge_instructions_become_task_level_multiple_choice_questions() {
     println!("{}", s.trim());
 }
 
+/// `pipeline frames` of the chunk dataset `chunks`, its files under `root`.
+fn frames(chunks: &Path, root: &Path, out: &Path) -> std::process::Output {
+    let arg = |p: &Path| p.to_str().unwrap().to_string();
+    let ff = arg(&ffmpeg());
+    run(&[
+        "frames",
+        "--from",
+        &arg(chunks),
+        "--video-root",
+        &arg(root),
+        "--out",
+        &arg(out),
+        "--ffmpeg",
+        &ff,
+        "--no-progress",
+    ])
+}
+
+fn manifest_json(ds: &Path) -> serde_json::Value {
+    serde_json::from_slice(&std::fs::read(ds.join("manifest.json")).unwrap()).unwrap()
+}
+
 #[test]
 fn embedded_images_become_frames_equal_to_the_records_own_jpegs() {
     // Each camera has its own reference (<file>#<record>#<camera>), so
@@ -259,21 +281,9 @@ fn embedded_images_become_frames_equal_to_the_records_own_jpegs() {
     let o = ingest(&repo().join("configs/rlds-bridge.toml"), &chunks, &[]);
     assert_eq!(o.status.code(), Some(0), "{}", text(&o));
     let images = t.path().join("images");
-    let o = run(&[
-        "frames",
-        "--from",
-        chunks.to_str().unwrap(),
-        "--video-root",
-        bridge().to_str().unwrap(),
-        "--out",
-        images.to_str().unwrap(),
-        "--ffmpeg",
-        ffmpeg().to_str().unwrap(),
-        "--no-progress",
-    ]);
+    let o = frames(&chunks, &bridge(), &images);
     assert_eq!(o.status.code(), Some(0), "{}", text(&o));
-    let m: serde_json::Value =
-        serde_json::from_slice(&std::fs::read(images.join("manifest.json")).unwrap()).unwrap();
+    let m = manifest_json(&images);
     assert_eq!(
         (&m["attrs"]["not_video"], &m["attrs"]["skipped"]),
         (&serde_json::json!(0), &serde_json::json!(0)),
@@ -299,21 +309,9 @@ fn embedded_images_become_frames_equal_to_the_records_own_jpegs() {
     // 20 records before it land, each image of the 5 after fails by name.
     let root = damaged(t.path(), |b, spans| b.truncate(spans[20].start + 10));
     let cut = t.path().join("cut");
-    let o = run(&[
-        "frames",
-        "--from",
-        chunks.to_str().unwrap(),
-        "--video-root",
-        root.to_str().unwrap(),
-        "--out",
-        cut.to_str().unwrap(),
-        "--ffmpeg",
-        ffmpeg().to_str().unwrap(),
-        "--no-progress",
-    ]);
+    let o = frames(&chunks, &root, &cut);
     assert_eq!(o.status.code(), Some(2), "{}", text(&o));
-    let m: serde_json::Value =
-        serde_json::from_slice(&std::fs::read(cut.join("manifest.json")).unwrap()).unwrap();
+    let m = manifest_json(&cut);
     assert_eq!(
         (&m["attrs"]["images"], &m["attrs"]["skipped"]),
         (&serde_json::json!(800), &serde_json::json!(200)),

@@ -493,10 +493,14 @@ pub struct ChunkJob<'a> {
 }
 
 /// What a chunk unit writes: the chunks of one statistics unit, or of one
-/// range of start frames of one of its episodes.
+/// range of start frames of one of its episodes. Its payload is the
+/// statistics unit's own (so plans made before ranges existed still
+/// resume), plus `stats_unit` where the ids no longer line up and `range`
+/// for a range.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 struct ChunkPart {
-    stats_unit: u32,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    stats_unit: Option<u32>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     range: Option<StartRange>,
 }
@@ -509,9 +513,12 @@ struct StartRange {
 }
 
 impl ChunkPart {
-    fn of(unit: &UnitSpec) -> Result<ChunkPart, UnitFailure> {
-        serde_json::from_value(unit.payload.clone())
-            .map_err(|e| UnitFailure::new(format!("bad unit payload: {e}")))
+    /// The part and its statistics unit's id.
+    fn of(unit: &UnitSpec) -> Result<(ChunkPart, u32), UnitFailure> {
+        let p: ChunkPart = serde_json::from_value(unit.payload.clone())
+            .map_err(|e| UnitFailure::new(format!("bad unit payload: {e}")))?;
+        let stats_unit = p.stats_unit.unwrap_or(unit.id);
+        Ok((p, stats_unit))
     }
 
     /// The start frames of episode `index` (of `frames` frames) this unit
@@ -556,12 +563,19 @@ fn chunk_units(plan: &IngestPlan) -> Result<Vec<UnitSpec>, IngestError> {
             .is_some_and(|s| s.keep_between_passes());
         let episodes = read.get(&u.id).and_then(Option::as_ref).filter(|_| keeps);
         let long = episodes.is_some_and(|e| e.iter().any(|&(_, n)| n as usize > per));
-        let part = |range| ChunkPart {
-            stats_unit: u.id,
-            range,
+        // The statistics unit's payload, naming the unit once ids differ.
+        let part = |range: Option<StartRange>, id: usize| {
+            let mut p = u.payload.clone();
+            if id != u.id as usize || range.is_some() {
+                p["stats_unit"] = json!(u.id);
+            }
+            if let Some(r) = range {
+                p["range"] = serde_json::to_value(r).expect("range serializes");
+            }
+            p
         };
         if !long {
-            units.push((u.label.clone(), u.weight, part(None)));
+            units.push((u.label.clone(), u.weight, part(None, units.len())));
             continue;
         }
         for &(episode, n) in episodes.expect("long implies read") {
@@ -572,18 +586,19 @@ fn chunk_units(plan: &IngestPlan) -> Result<Vec<UnitSpec>, IngestError> {
                 let to = if last { usize::MAX } else { from + per };
                 let label = format!("{} episode {episode} starts {from}-", u.label);
                 let weight = (n.min(from + per) - from) as u64;
-                units.push((label, weight, part(Some(StartRange { episode, from, to }))));
+                let p = part(Some(StartRange { episode, from, to }), units.len());
+                units.push((label, weight, p));
             }
         }
     }
     Ok(units
         .into_iter()
         .enumerate()
-        .map(|(id, (label, weight, part))| UnitSpec {
+        .map(|(id, (label, weight, payload))| UnitSpec {
             id: id as u32,
             label,
             weight,
-            payload: serde_json::to_value(part).expect("payload serializes"),
+            payload,
         })
         .collect())
 }
@@ -643,11 +658,11 @@ impl Job for ChunkJob<'_> {
         Ok(self.units.clone())
     }
     fn run_unit(&self, unit: &UnitSpec, ctx: &UnitContext) -> Result<UnitOutput, UnitFailure> {
-        let part = ChunkPart::of(unit)?;
-        if let Some(f) = self.skipped(part.stats_unit) {
+        let (part, stats_id) = ChunkPart::of(unit)?;
+        if let Some(f) = self.skipped(stats_id) {
             return Err(f);
         }
-        let stats_unit = &self.plan.units[part.stats_unit as usize];
+        let stats_unit = &self.plan.units[stats_id as usize];
         let (si, eps) = self.plan.unit_episodes(stats_unit)?;
         let src = &self.plan.sources[si];
         let cfg = &self.plan.cfg;
@@ -689,7 +704,7 @@ impl Job for ChunkJob<'_> {
         let write_err = |e: shards::ShardError| IngestError::Shards(e);
         episode_cache::read(
             &self.plan.out,
-            part.stats_unit,
+            stats_id,
             src.as_ref(),
             &eps,
             &mut inputs,
@@ -771,9 +786,9 @@ impl Job for ChunkJob<'_> {
             let data: ChunkUnitData = serde_json::from_value(d.output.data.clone())
                 .map_err(|e| JobError::Commit(format!("unit {}: {e}", d.unit)))?;
             if let Some(unit) = self.units.iter().find(|u| u.id == d.unit) {
-                let part = ChunkPart::of(unit)
+                let (_, stats_id) = ChunkPart::of(unit)
                     .map_err(|e| JobError::Commit(format!("unit {}: {e}", d.unit)))?;
-                let stats_unit = &self.plan.units[part.stats_unit as usize];
+                let stats_unit = &self.plan.units[stats_id as usize];
                 let (si, _) = self
                     .plan
                     .unit_episodes(stats_unit)

@@ -23,7 +23,12 @@ OUT = ROOT / "docs/gallery"
 SOURCES = {"demo-g1": ROOT / "data/lerobot-v21-unitree-g1",
            "rlds-bridge": ROOT / "tests/data/rlds-bridge-debug/1.0.0"}
 WANT = {"demo-g1": ["QA_TASK_PROGRESS", "QA_SUCCESS_DETECTION"],
-        "rlds-bridge": ["QA_ACTION_UNDERSTANDING", "QA_TASK_PROGRESS"]}
+        "rlds-bridge": ["QA_ACTION_UNDERSTANDING", "QA_TASK_PROGRESS"],
+        "agibot-fixture": ["QA_TRAJ_UNDERSTANDING"]}
+# The AgiBot fixture's sources, each under its own root (scripts/eriq_gen.sh).
+AGIBOT = {"agibot_beta": "agibot-beta", "agibot_sparse": "agibot-sparse",
+          "agibot_aligned": "agibot-aligned"}
+COLORS = ["#e6194b", "#3cb44b", "#4363d8", "#f58231"]
 
 reader = (ROOT / "tests/python/rlds_reference.py").read_text()
 ns = {}
@@ -31,16 +36,17 @@ exec(reader.split("# -----------------------------------------------------------
 
 
 def questions(name):
-    """(sub-task, prompt, answer, images) of training and held-out records."""
+    """(sub-task, prompt, answer, images, dataset) of training and held-out records."""
     d = WORK / name
     m = json.loads((d / "train/manifest.json").read_text())
     for s in m["shards"]:
         for r in pq.read_table(d / "train" / s["file"], columns=["id", "conversation", "images"]).to_pylist():
             yield r["id"].split(":")[0], r["conversation"][0]["text"], r["conversation"][1]["text"], \
-                [i["path"] for i in r["images"]]
+                [i["path"] for i in r["images"]], r["id"].split(":")[1]
     for f in sorted((d / "eriq").glob("*.json")):
         for q in json.loads(f.read_text()):
-            yield q["id"].split(":")[0], q["conversations"][0]["value"], q["gt_answer"], q["image"]
+            yield q["id"].split(":")[0], q["conversations"][0]["value"], q["gt_answer"], q["image"], \
+                q["source"]["dataset"]
 
 
 def video_frame(path: Path, index: int) -> Image.Image:
@@ -61,12 +67,28 @@ def rlds_frame(root: Path, ref: str, index: int) -> Image.Image:
     return Image.open(io.BytesIO(images[index])).convert("RGB")
 
 
-def frame(name, image):
+def frame(name, image, dataset):
     ref, index = image.rsplit("#frame=", 1)
-    root = SOURCES[name]
+    root = ROOT / "out/fixtures/hdf5" / AGIBOT[dataset] if name == "agibot-fixture" else SOURCES[name]
     if name == "rlds-bridge":
         return rlds_frame(root, ref, int(index))
     return video_frame(root / ref, int(index))
+
+
+def draw_paths(img, prompt):
+    """The options' point lists drawn on the frame, each in its colour, with its letter."""
+    from PIL import ImageDraw
+    img = img.copy()
+    d = ImageDraw.Draw(img)
+    for line in prompt.split("\n"):
+        if len(line) > 3 and line[0] in "ABCD" and line[1:3] == ". " and line[3] == "[":
+            pts = [tuple(int(c) for c in p.split(", ")) for p in line[3:].strip("[]()").split("), (")]
+            color = COLORS["ABCD".index(line[0])]
+            d.line(pts, fill=color, width=3)
+            for x, y in pts:
+                d.ellipse([x - 3, y - 3, x + 3, y + 3], fill=color)
+            d.text((pts[-1][0] + 6, pts[-1][1] - 6), line[0], fill=color)
+    return img
 
 
 def strip(frames, height=160):
@@ -87,17 +109,26 @@ def main():
              "the `<image>` tags stand for them, the answer the generator recorded.", ""]
     for name, subs in WANT.items():
         for sub in subs:
-            for s, prompt, answer, images in questions(name):
+            for s, prompt, answer, images, dataset in questions(name):
                 if s != sub:
                     continue
                 try:
-                    frames = [frame(name, i) for i in images]
-                except (FileNotFoundError, IndexError, av.error.FileNotFoundError):
+                    frames = [frame(name, i, dataset) for i in images]
+                except (FileNotFoundError, IndexError, av.error.FileNotFoundError, av.error.InvalidDataError):
                     continue
                 jpg = f"{name}-{sub.lower()}.jpg"
-                strip(frames).save(OUT / jpg, quality=85)
+                note = []
+                if sub == "QA_TRAJ_UNDERSTANDING":
+                    frames = [draw_paths(frames[0], prompt)]
+                    strip(frames, height=frames[0].height).save(OUT / jpg, quality=90)
+                    note = ["The options drawn on the frame (A red, B green, C blue, D orange). The",
+                            "fixture's camera calibration is invented (tests/fixtures/README.md) and its",
+                            "head video is the G1 recording these trajectories come from, so the paths",
+                            "show the options' geometry, not the arm in this image.", ""]
+                else:
+                    strip(frames).save(OUT / jpg, quality=85)
                 text = prompt.replace("<image>\n", "").strip()
-                lines += [f"## {name}: {sub}", "", f"![frames]({jpg})", "",
+                lines += [f"## {name}: {sub}", "", f"![frames]({jpg})", ""] + note + [
                           "```", text, "```", "", f"Answer: **{answer}**; frames: "
                           + ", ".join(f"`{i}`" for i in images), ""]
                 print(f"{name} {sub}: {len(frames)} frames -> {jpg}")

@@ -1,5 +1,6 @@
-//! Crash-resume fault injection over every job kind: ingest, training,
-//! tokenize, mix, pack and the report (its training units and evaluation).
+//! Crash-resume fault injection over every job kind: ingest (LeRobot, and a
+//! recording whose chunk pass is split into ranges), training, tokenize,
+//! mix, pack and the report (its training units and evaluation).
 //!
 //! Each job is first run uninterrupted (the reference), then crashed many
 //! times and resumed: at named crash points inside shard writes, marker and
@@ -262,6 +263,33 @@ fn every_job_kind_survives_crashes_anywhere() {
     let out = t.path().join("chunks");
     let args = ingest_args(&cfg, &out);
     crash_and_resume("ingest", &args, &out, 11, &|o| same_dataset(&reference, o));
+
+    // A recording whose chunk pass is split into ranges (its episodes kept
+    // between the passes): the franka bag at 20 chunk starts per unit.
+    let bag_cfg = t.path().join("bag.toml");
+    let committed = std::fs::read_to_string(repo().join("configs/bag-franka.toml"))
+        .unwrap()
+        .replace("\"../tests/", &format!("\"{}/tests/", repo().display()));
+    let at = committed.find("[[sources]]").unwrap();
+    let ranged = format!(
+        "{}[units]\nframes_per_unit = 20\n\n{}",
+        &committed[..at],
+        &committed[at..]
+    );
+    std::fs::write(&bag_cfg, ranged).unwrap();
+    let bag_ref = t.path().join("ref-bag");
+    let o = ingest(&bag_cfg, &bag_ref, &[]);
+    assert!(o.status.success(), "{}", text(&o));
+    assert!(
+        text(&o).contains("ingest.chunks: 6 units planned"),
+        "{}",
+        text(&o)
+    );
+    let bag = t.path().join("bag");
+    let args = ingest_args(&bag_cfg, &bag);
+    crash_and_resume("ingest (recording ranges)", &args, &bag, 23, &|o| {
+        same_dataset(&bag_ref, o)
+    });
 
     // Training: a tiny FACT with frequent checkpoints.
     let fact = t.path().join("fact.toml");

@@ -214,8 +214,9 @@ fn a_recording_split_into_ranges_gives_the_records_of_one_unit_and_survives_a_cr
         std::fs::read(a.join("stats.json")).unwrap(),
         std::fs::read(b.join("stats.json")).unwrap()
     );
-    // Killed while publishing the third range's shard, then resumed: the
-    // files of the uninterrupted ranged run, byte for byte.
+    // Killed while publishing the third range's shard (one worker, so the
+    // first two ranges are done), then resumed: the files of the
+    // uninterrupted ranged run, byte for byte.
     let c = t.path().join("crashed");
     let o = job_command_env(&ranged, &c, ("PIPELINE_CRASH_AT", "shard.before_publish:3"));
     assert!(!o.status.success(), "the crash point was not reached");
@@ -238,7 +239,7 @@ fn job_command_env(cfg: &Path, out: &Path, env: (&str, &str)) -> std::process::O
             "--out",
             out.to_str().unwrap(),
         ])
-        .arg("--no-progress")
+        .args(["--no-progress", "--workers", "1"])
         .env(env.0, env.1)
         .output()
         .unwrap()

@@ -143,6 +143,15 @@ RUNS.update({
 })
 
 
+# Stage 3 probes against s3-flat at the stage budget (1,500 steps): the
+# optimizer knobs not yet run on the chosen encoder.
+RUNS.update({
+    "s3-flat-ema": ("s3-flat with an EMA of the weights for evaluation (decay 0.999)",
+                    {**S3, "model.query_from_chunk": True, "train.ema_decay": 0.999}),
+    "s3-flat-lr2e-3": ("s3-flat with peak lr 2e-3 (was 1e-3)",
+                       {**S3, "model.query_from_chunk": True, "train.lr": 2e-3}),
+})
+
 # Regularization: the 20k curve overfits (validation rises while the training
 # loss falls), so the 6,000-step schedule with stronger decoupled weight decay.
 RUNS.update({

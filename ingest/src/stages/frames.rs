@@ -940,6 +940,9 @@ fn reencode(
 
 /// The output side every ffmpeg run shares: each frame as it comes, MJPEG
 /// at the configured quality, to stdout.
+/// MJPEG to stdout, bit-exact: the C integer DCT, no version comment and
+/// bit-exact pixel-format conversion, so the bytes depend on the ffmpeg
+/// build, not on the CPU's SIMD paths.
 fn mjpeg_to_stdout<'a>(cmd: &'a mut Command, opts: &FramesOptions) -> &'a mut Command {
     cmd.args([
         "-fps_mode",
@@ -948,6 +951,12 @@ fn mjpeg_to_stdout<'a>(cmd: &'a mut Command, opts: &FramesOptions) -> &'a mut Co
         "image2pipe",
         "-c:v",
         "mjpeg",
+        "-flags",
+        "+bitexact",
+        "-dct",
+        "int",
+        "-sws_flags",
+        "bicubic+accurate_rnd+bitexact",
     ])
     .args(["-q:v", &opts.quality.to_string(), "-"])
 }
@@ -964,8 +973,13 @@ fn decoded(jpeg: Vec<u8>, time: f64) -> Result<Decoded, String> {
 }
 
 /// The scale filter that fits images into `s` x `s`, aspect kept, never up.
+/// Fit within `s` x `s`, aspect kept; bicubic with the bit-exact,
+/// accurately rounded paths (the same pixels on any CPU).
 fn scale_filter(s: u32) -> String {
-    format!("scale='min({s},iw)':'min({s},ih)':force_original_aspect_ratio=decrease")
+    format!(
+        "scale='min({s},iw)':'min({s},ih)':force_original_aspect_ratio=decrease:\
+         flags=bicubic+accurate_rnd+bitexact"
+    )
 }
 
 /// ffmpeg's exit status and last error line.

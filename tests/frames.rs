@@ -58,14 +58,7 @@ fn referenced_frames_are_the_frames_pyav_decodes_and_a_missing_video_fails_its_r
         "{}",
         text(&o)
     );
-    let c = std::process::Command::new(python())
-        .arg(repo().join("tests/python/check_frames.py"))
-        .args([&out, &g1()])
-        .arg("448")
-        .output()
-        .unwrap();
-    assert!(c.status.success(), "{}", text(&c));
-    println!("{}", String::from_utf8_lossy(&c.stdout).trim());
+    check_frames(&out, &g1(), 448);
     // One image per distinct referenced frame: stride 1, one camera, so one
     // per chunk of episodes 1 and 2; episode 3's all failed.
     let m: serde_json::Value =
@@ -192,12 +185,5 @@ fn eriq_benchmark_images_are_the_frames_pyav_decodes() {
     assert_eq!(images + skipped, refs.len() as u64, "{a}");
     assert!(images > 0, "{a}");
     assert_eq!(o.status.code(), Some(if skipped > 0 { 2 } else { 0 }));
-    let c = std::process::Command::new(python())
-        .arg(repo().join("tests/python/check_frames.py"))
-        .args([&out, &g1()])
-        .arg("448")
-        .output()
-        .unwrap();
-    assert!(c.status.success(), "{}", text(&c));
-    println!("{}", String::from_utf8_lossy(&c.stdout).trim());
+    check_frames(&out, &g1(), 448);
 }

@@ -397,14 +397,7 @@ horizon = 10
         "--no-progress",
     ]);
     assert_eq!(o.status.code(), Some(0), "{}", text(&o));
-    let c = std::process::Command::new(python())
-        .arg(repo().join("tests/python/check_frames.py"))
-        .args([&images, t.path()])
-        .arg("448")
-        .output()
-        .unwrap();
-    assert!(c.status.success(), "{}", text(&c));
-    println!("{}", String::from_utf8_lossy(&c.stdout).trim());
+    check_frames(&images, t.path(), 448);
     // A camera topic the recording lacks is named with the topics it has.
     let bad = t.path().join("bad.toml");
     let cfg_text = std::fs::read_to_string(&cfg).unwrap();

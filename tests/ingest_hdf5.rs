@@ -1197,12 +1197,5 @@ fn aloha_image_rows_become_images_equal_to_h5py_and_pillow() {
     let out = t.path().join("images");
     let o = frames(&["--dataset", "aloha"], &out);
     assert_eq!(o.status.code(), Some(0), "{}", text(&o));
-    let c = std::process::Command::new(python())
-        .arg(repo().join("tests/python/check_frames.py"))
-        .args([&out, &root])
-        .arg("448")
-        .output()
-        .unwrap();
-    assert!(c.status.success(), "{}", text(&c));
-    println!("{}", String::from_utf8_lossy(&c.stdout).trim());
+    check_frames(&out, &root, 448);
 }

@@ -296,15 +296,7 @@ fn embedded_images_become_frames_equal_to_the_records_own_jpegs() {
         "{}",
         m["attrs"]
     );
-    let c = std::process::Command::new(python())
-        .arg(repo().join("tests/python/check_frames.py"))
-        .arg(&images)
-        .arg(bridge())
-        .arg("448")
-        .output()
-        .unwrap();
-    assert!(c.status.success(), "{}", text(&c));
-    println!("{}", String::from_utf8_lossy(&c.stdout).trim());
+    check_frames(&images, &bridge(), 448);
     // The same references into a file cut in the middle of record 20: the
     // 20 records before it land, each image of the 5 after fails by name.
     let root = damaged(t.path(), |b, spans| b.truncate(spans[20].start + 10));

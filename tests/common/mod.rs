@@ -58,6 +58,20 @@ pub fn job_command(cmd: &str, cfg: &Path, out: &Path, extra: &[&str]) -> Output 
     run(&args)
 }
 
+/// `tests/python/check_frames.py IMAGES ROOT MAX_SIDE`: the images dataset
+/// against PyAV, h5py, rosbags or the TFRecord reader (whichever each
+/// reference needs); fails the test with the script's output.
+pub fn check_frames(images: &Path, root: &Path, max_side: u32) {
+    let c = std::process::Command::new(python())
+        .arg(repo().join("tests/python/check_frames.py"))
+        .args([images, root])
+        .arg(max_side.to_string())
+        .output()
+        .unwrap();
+    assert!(c.status.success(), "{}", text(&c));
+    println!("{}", String::from_utf8_lossy(&c.stdout).trim());
+}
+
 pub fn text(o: &Output) -> String {
     format!(
         "status {:?}\nstdout:\n{}\nstderr:\n{}",

@@ -731,10 +731,11 @@ fn decode_record(
 
 /// Where each record of a TFRecord file starts, found once per file and
 /// unit by walking the framing (headers only), so every camera of every
-/// record is one seek, not a walk from the start.
+/// record is one seek on the open file, not a walk from the start.
 #[derive(Default)]
 struct RecordIndex {
     file: PathBuf,
+    reader: Option<FileRecords>,
     /// Header offsets of the records before the first broken one.
     starts: Vec<u64>,
     /// Why the walk stopped early, if it did.
@@ -758,7 +759,7 @@ impl RecordIndex {
                 None => format!("the file has {n} records, not {}", record + 1),
             });
         };
-        let mut r = open_records(path)?;
+        let r = self.reader.as_mut().expect("indexed above");
         r.seek_to(at).map_err(|e| e.to_string())?;
         let n = r.next_header().map_err(|e| e.to_string())?;
         let n = n.ok_or_else(|| format!("record {record}: the file shrank"))?;
@@ -766,11 +767,13 @@ impl RecordIndex {
     }
 
     fn index(&mut self, path: &Path) -> Result<(), String> {
+        // Opened first: a file that does not open leaves no half-made index.
+        let reader = open_records(path)?;
         *self = RecordIndex {
             file: path.to_path_buf(),
             ..Default::default()
         };
-        let mut r = open_records(path)?;
+        let r = self.reader.insert(reader);
         loop {
             let at = r.offset();
             match r.next_header() {

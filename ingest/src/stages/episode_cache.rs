@@ -55,12 +55,14 @@ pub(crate) fn read(
         inputs.extend(kept_inputs);
         return episodes.into_iter().try_for_each(sink);
     }
-    let (mut read_inputs, mut kept) = (Vec::new(), Vec::new());
+    // Each episode is encoded as it passes, not copied and kept.
+    let (mut read_inputs, mut body, mut n) = (Vec::new(), Enc(Vec::new()), 0u64);
     src.read(eps, &mut read_inputs, &mut |ep| {
-        kept.push(ep.clone());
+        encode_episode(&mut body, &ep);
+        n += 1;
         sink(ep)
     })?;
-    let bytes = encode(&read_inputs, &kept);
+    let bytes = assemble(&read_inputs, n, body.0);
     if let Some(dir) = path.parent() {
         std::fs::create_dir_all(dir).map_err(|e| IngestError::io(dir, e))?;
     }
@@ -103,18 +105,17 @@ impl Enc {
     }
 }
 
-fn encode(inputs: &[InputFile], episodes: &[Episode]) -> Vec<u8> {
-    let mut e = Enc(Vec::new());
+/// The file: the inputs, then `n` episodes already encoded in `episodes`.
+fn assemble(inputs: &[InputFile], n: u64, episodes: Vec<u8>) -> Vec<u8> {
+    let mut e = Enc(Vec::with_capacity(episodes.len() + 64));
     e.u64(inputs.len() as u64);
     for i in inputs {
         e.str(&i.path);
         e.u64(i.bytes);
         e.str(&i.xxh3);
     }
-    e.u64(episodes.len() as u64);
-    for ep in episodes {
-        encode_episode(&mut e, ep);
-    }
+    e.u64(n);
+    e.0.extend_from_slice(&episodes);
     let payload = e.0;
     let mut out = Vec::with_capacity(payload.len() + 24);
     out.extend_from_slice(MAGIC);
@@ -331,7 +332,10 @@ mod tests {
             bytes: 10,
             xxh3: "00ff".into(),
         }];
-        let bytes = encode(&inputs, &[episode(), episode()]);
+        let mut body = Enc(Vec::new());
+        encode_episode(&mut body, &episode());
+        encode_episode(&mut body, &episode());
+        let bytes = assemble(&inputs, 2, body.0);
         let (i, eps) = decode(&bytes).unwrap();
         assert_eq!(i, inputs);
         assert_eq!(eps.len(), 2);

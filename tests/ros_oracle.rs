@@ -12,6 +12,8 @@ use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
 
 use common::*;
+use ingest::formats::ros::msgdef::{ArrayKind, BaseType, Primitive, Schema};
+use ingest::formats::ros::projection::{Fields, Scratch};
 use ingest::formats::ros::python::{rosbags_decode_all, RosbagsTypestore};
 use ingest::formats::ros::{open_bag, Decoder, DefinitionSource, RosError};
 
@@ -473,4 +475,140 @@ fn typestore_and_oracle_initialise_from_many_threads_at_once() {
             "attempt {attempt}: child failed: {status}"
         );
     }
+}
+
+/// Every path a projection can take from messages of `schema`: each field
+/// reached through single nested messages (leaves), and separately each
+/// nested message named whole (a projection holds no path under another).
+fn projection_paths(schema: &Schema) -> (Vec<String>, Vec<String>) {
+    fn walk(
+        schema: &Schema,
+        ty: &str,
+        prefix: &str,
+        leaves: &mut Vec<String>,
+        wholes: &mut Vec<String>,
+    ) {
+        for f in &schema.types[ty].fields {
+            let path = format!("{prefix}{}", f.name);
+            match (&f.base, f.array) {
+                (BaseType::Message(sub), ArrayKind::Single) => {
+                    wholes.push(path.clone());
+                    walk(schema, sub, &format!("{path}."), leaves, wholes);
+                }
+                (BaseType::Message(_), _) => {}
+                (BaseType::Primitive(Primitive::Time | Primitive::Duration), _) => {}
+                (BaseType::Primitive(Primitive::WString), a) if a != ArrayKind::Single => {}
+                _ => leaves.push(path),
+            }
+        }
+    }
+    let (mut leaves, mut wholes) = (Vec::new(), Vec::new());
+    walk(schema, &schema.root, "", &mut leaves, &mut wholes);
+    leaves.push("no_such_field".into());
+    (leaves, wholes)
+}
+
+/// What every lookup answers for `path`, floats by their bits.
+fn lookups(m: &impl Fields, path: &str) -> String {
+    let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+    format!(
+        "{path}: has {} number {:?} numbers {:?} strings {:?} stamp {:?}",
+        m.has(path),
+        m.number(path).map(f64::to_bits),
+        m.numbers(path).map(|v| bits(&v)),
+        m.strings(path),
+        m.stamp_ns(path)
+    )
+}
+
+#[test]
+fn typed_extraction_answers_what_the_decoded_message_answers_on_every_bag() {
+    let ros2 = RosbagsTypestore::new("ros2_humble").expect("rosbags typestore");
+    let (mut messages, mut lookups_equal, mut cuts) = (0usize, 0usize, 0usize);
+    let mut schemas = BTreeSet::new();
+    for bag in all_bags().iter().filter(|b| !is_ros1(b)) {
+        let Ok(b) = open_bag(bag) else { continue };
+        let mut projected = BTreeMap::new();
+        for c in b.connections() {
+            let Ok(d) = Decoder::new(c, b.path(), Some(&ros2)) else {
+                continue;
+            };
+            let (leaves, wholes) = projection_paths(d.schema());
+            let mut ps = Vec::new();
+            for paths in std::iter::once(leaves).chain(wholes.into_iter().map(|w| vec![w])) {
+                let refs: Vec<&str> = paths.iter().map(String::as_str).collect();
+                let p = d.projection(&refs).unwrap_or_else(|| {
+                    panic!("{}: {}: no projection of {refs:?}", short(bag), c.topic)
+                });
+                ps.push((p, paths));
+            }
+            schemas.insert(d.schema().root.clone());
+            projected.insert(c.id, (d, ps));
+        }
+        let Ok(msgs) = b.messages(&[]) else { continue };
+        let mut scratch = Scratch::default();
+        for m in msgs {
+            let Ok(m) = m else { break };
+            let Some((d, ps)) = projected.get(&m.conn) else {
+                continue;
+            };
+            let Ok(v) = d.decode_generic(&m.data) else {
+                continue;
+            };
+            messages += 1;
+            for (p, paths) in ps {
+                let got = p.read(&m.data, &mut scratch).unwrap_or_else(|e| {
+                    panic!(
+                        "{}: message {}: the decoder reads it, the projection: {e}",
+                        short(bag),
+                        m.index
+                    )
+                });
+                for path in paths {
+                    assert_eq!(
+                        lookups(&got, path),
+                        lookups(&v, path),
+                        "{}: message {}",
+                        short(bag),
+                        m.index
+                    );
+                    lookups_equal += 1;
+                }
+            }
+            // Cut short or padded too long: the two agree on what is valid.
+            let n = m.data.len();
+            for cut in [4, n / 3, n / 2, n.saturating_sub(5), n.saturating_sub(1)] {
+                let data = &m.data[..cut.min(n)];
+                for (p, paths) in ps {
+                    let ok = p.read(data, &mut scratch).is_ok();
+                    assert_eq!(
+                        ok,
+                        d.decode_generic(data).is_ok(),
+                        "{}: {} message {} cut at {cut}, taking {paths:?}",
+                        short(bag),
+                        d.schema().root,
+                        m.index
+                    );
+                    cuts += 1;
+                }
+            }
+        }
+    }
+    println!(
+        "{messages} messages of {} types, {lookups_equal} lookups equal, {cuts} cut messages agree",
+        schemas.len()
+    );
+    for ty in [
+        "sensor_msgs/msg/JointState",
+        "geometry_msgs/msg/PoseStamped",
+        "std_msgs/msg/String",
+    ] {
+        assert!(schemas.contains(ty), "no {ty} among {schemas:?}");
+    }
+    assert!(
+        schemas.len() >= 10,
+        "only {} message types: {schemas:?}",
+        schemas.len()
+    );
+    assert!(messages > 10_000, "only {messages} messages");
 }

@@ -151,6 +151,21 @@ fn decode_with(set: &[(String, Connection)], data: &[u8], generic: fn(&Schema, &
     let fast = d.decode(&raw).is_ok();
     let slow = d.decode_generic(msg).is_ok();
     assert_eq!(fast, slow, "fast path and generic decoder disagree");
+    // So must the typed extractor of the type's top-level fields.
+    let names: Vec<&str> = d
+        .schema()
+        .types
+        .get(&d.schema().root)
+        .map(|t| t.fields.iter().map(|f| f.name.as_str()).collect())
+        .unwrap_or_default();
+    if let Some(p) = d.projection(&names) {
+        let mut scratch = ingest::formats::ros::projection::Scratch::default();
+        let projected = p.read(msg, &mut scratch).is_ok();
+        assert_eq!(
+            projected, slow,
+            "typed extractor and generic decoder disagree"
+        );
+    }
 }
 
 pub fn cdr_message(data: &[u8]) {

@@ -16,7 +16,7 @@ use super::Value;
 pub const MAX_TRAILING: usize = 3;
 
 /// Nesting deeper than this is treated as a recursive definition.
-const MAX_DEPTH: usize = 64;
+pub(crate) const MAX_DEPTH: usize = 64;
 
 /// The field ROS 2 adds to messages without fields (`std_msgs/msg/Empty`,
 /// empty service requests): IDL structs need at least one member.
@@ -138,6 +138,16 @@ impl<'a> Reader<'a> {
     }
 
     pub(crate) fn string(&mut self, what: &str, bound: Option<usize>) -> Result<String, String> {
+        Ok(self.str_slice(what, bound)?.to_string())
+    }
+
+    /// A string's text where it lies in the message, checked as
+    /// [`Reader::string`] checks it, copied nowhere.
+    pub(crate) fn str_slice(
+        &mut self,
+        what: &str,
+        bound: Option<usize>,
+    ) -> Result<&'a str, String> {
         let len = self.u32(what)? as usize;
         if len == 0 {
             return Err(format!(
@@ -158,7 +168,7 @@ impl<'a> Reader<'a> {
                 ));
             }
         }
-        Ok(s.to_string())
+        Ok(s)
     }
 
     /// `wstring`: u32 count of UTF-16 code units, then the units (no NUL).
@@ -219,26 +229,36 @@ impl<'a> Reader<'a> {
         what: &str,
         conv: impl Fn([u8; N]) -> T,
     ) -> Result<Vec<T>, String> {
+        let mut out = Vec::with_capacity(n);
+        self.packed_each::<N>(n, what, |a| out.push(conv(a)))?;
+        Ok(out)
+    }
+
+    /// `n` packed primitives of `N` bytes, each handed over in little-endian
+    /// byte order (aligned first when `n > 0`).
+    fn packed_each<const N: usize>(
+        &mut self,
+        n: usize,
+        what: &str,
+        mut each: impl FnMut([u8; N]),
+    ) -> Result<(), String> {
         if n == 0 {
-            return Ok(Vec::new());
+            return Ok(());
         }
         self.align(N)?;
         let total = n
             .checked_mul(N)
             .ok_or_else(|| format!("{what}: array too large"))?;
         let raw = self.take(total, what)?;
-        let le = self.le;
-        Ok(raw
-            .chunks_exact(N)
-            .map(|c| {
-                let mut a = [0u8; N];
-                a.copy_from_slice(c);
-                if !le {
-                    a.reverse();
-                }
-                conv(a)
-            })
-            .collect())
+        for c in raw.chunks_exact(N) {
+            let mut a = [0u8; N];
+            a.copy_from_slice(c);
+            if !self.le {
+                a.reverse();
+            }
+            each(a);
+        }
+        Ok(())
     }
 
     pub(crate) fn f64s(&mut self, n: usize, what: &str) -> Result<Vec<f64>, String> {
@@ -268,9 +288,30 @@ impl<'a> Reader<'a> {
     }
 
     fn field(&mut self, schema: &Schema, f: &FieldDef, depth: usize) -> Result<Value, String> {
+        if f.array == ArrayKind::Single {
+            return self.single(schema, f, depth);
+        }
+        let n = self.array_len(f)?;
+        let what = f.name.as_str();
+        match &f.base {
+            BaseType::Primitive(p) => self.prim_array(*p, n, f, what),
+            BaseType::Message(name) => {
+                let def = lookup(schema, name)?;
+                let mut items = Vec::with_capacity(n);
+                for _ in 0..n {
+                    items.push(self.message(schema, def, depth + 1)?);
+                }
+                Ok(Value::Array(items))
+            }
+        }
+    }
+
+    /// The element count of an array field (read from the message unless
+    /// fixed), checked against its bound and the bytes left.
+    pub(crate) fn array_len(&mut self, f: &FieldDef) -> Result<usize, String> {
         let what = f.name.as_str();
         let n = match f.array {
-            ArrayKind::Single => return self.single(schema, f, depth),
+            ArrayKind::Single => 1,
             ArrayKind::Fixed(n) => n,
             ArrayKind::Unbounded | ArrayKind::Bounded(_) => {
                 let bound = match f.array {
@@ -299,17 +340,7 @@ impl<'a> Reader<'a> {
                 self.remaining()
             ));
         }
-        match &f.base {
-            BaseType::Primitive(p) => self.prim_array(*p, n, f, what),
-            BaseType::Message(name) => {
-                let def = lookup(schema, name)?;
-                let mut items = Vec::with_capacity(n);
-                for _ in 0..n {
-                    items.push(self.message(schema, def, depth + 1)?);
-                }
-                Ok(Value::Array(items))
-            }
-        }
+        Ok(n)
     }
 
     fn prim_array(
@@ -382,7 +413,103 @@ impl<'a> Reader<'a> {
     }
 }
 
-fn lookup<'s>(schema: &'s Schema, name: &str) -> Result<&'s MsgDef, String> {
+/// Walking past what a projection does not take: the checks of decoding
+/// (alignment, counts, bounds, NUL and UTF-8 of strings), nothing built.
+impl<'a> Reader<'a> {
+    pub(crate) fn skip_message(
+        &mut self,
+        schema: &Schema,
+        def: &MsgDef,
+        depth: usize,
+    ) -> Result<(), String> {
+        if depth > MAX_DEPTH {
+            return Err(format!("{}: nesting deeper than {MAX_DEPTH}", def.name));
+        }
+        if def.fields.is_empty() {
+            self.u8(&format!("{}.{EMPTY_STRUCT_FIELD}", def.name))?;
+        }
+        for f in &def.fields {
+            self.skip_field(schema, f, depth)?;
+        }
+        Ok(())
+    }
+
+    pub(crate) fn skip_field(
+        &mut self,
+        schema: &Schema,
+        f: &FieldDef,
+        depth: usize,
+    ) -> Result<(), String> {
+        let n = self.array_len(f)?;
+        match &f.base {
+            BaseType::Message(name) => {
+                let def = lookup(schema, name)?;
+                for _ in 0..n {
+                    self.skip_message(schema, def, depth + 1)?;
+                }
+                Ok(())
+            }
+            BaseType::Primitive(p) if is_number(*p) => self.numbers(*p, n, &f.name, |_| ()),
+            BaseType::Primitive(p) => {
+                for _ in 0..n {
+                    self.skip_text_or_time(*p, f)?;
+                }
+                Ok(())
+            }
+        }
+    }
+
+    fn skip_text_or_time(&mut self, p: Primitive, f: &FieldDef) -> Result<(), String> {
+        let what = f.name.as_str();
+        match p {
+            Primitive::String => self.str_slice(what, f.string_bound).map(drop),
+            Primitive::WString => self.wstring(what, f.string_bound).map(drop),
+            _ => {
+                self.u32(what)?;
+                self.u32(what).map(drop)
+            }
+        }
+    }
+
+    /// `n` numbers of primitive `p` (one for a scalar: `n = 1` reads it the
+    /// way a single field is read), each as the `f64` that
+    /// [`Value::as_f64`] gives for the decoded value.
+    pub(crate) fn numbers(
+        &mut self,
+        p: Primitive,
+        n: usize,
+        what: &str,
+        mut each: impl FnMut(f64),
+    ) -> Result<(), String> {
+        use Primitive as P;
+        match p {
+            P::Bool => self.packed_each::<1>(n, what, |a| each((a[0] != 0) as u8 as f64)),
+            P::Byte | P::Char | P::U8 => self.packed_each::<1>(n, what, |a| each(a[0] as f64)),
+            P::I8 => self.packed_each::<1>(n, what, |a| each(a[0] as i8 as f64)),
+            P::I16 => self.packed_each::<2>(n, what, |a| each(i16::from_le_bytes(a) as f64)),
+            P::U16 => self.packed_each::<2>(n, what, |a| each(u16::from_le_bytes(a) as f64)),
+            P::I32 => self.packed_each::<4>(n, what, |a| each(i32::from_le_bytes(a) as f64)),
+            P::U32 => self.packed_each::<4>(n, what, |a| each(u32::from_le_bytes(a) as f64)),
+            P::I64 => self.packed_each::<8>(n, what, |a| each(i64::from_le_bytes(a) as f64)),
+            P::U64 => self.packed_each::<8>(n, what, |a| each(u64::from_le_bytes(a) as f64)),
+            P::F32 => self.packed_each::<4>(n, what, |a| each(f32::from_le_bytes(a) as f64)),
+            P::F64 => self.packed_each::<8>(n, what, |a| each(f64::from_le_bytes(a))),
+            P::String | P::WString | P::Time | P::Duration => {
+                Err(format!("{what}: {p:?} is not a number"))
+            }
+        }
+    }
+}
+
+/// Primitives that decode to one number each.
+pub(crate) fn is_number(p: Primitive) -> bool {
+    !matches!(
+        p,
+        Primitive::String | Primitive::WString | Primitive::Time | Primitive::Duration
+    )
+}
+
+pub(crate) fn lookup<'s>(schema: &'s Schema, name: &str) -> Result<&'s MsgDef, String> {
     schema
         .types
         .get(name)

@@ -12,6 +12,7 @@ use std::path::{Path, PathBuf};
 
 use super::fast::FastPath;
 use super::msgdef::{self, Schema};
+use super::projection::Projection;
 use super::ros1ser::{self, Ros1Decoder};
 use super::{cdr, Connection, Encoding, RawMessage, RosError, Value};
 
@@ -89,6 +90,15 @@ impl Decoder {
     /// Whether a hand-written fast path decodes this connection.
     pub fn is_fast(&self) -> bool {
         self.fast.is_some() || self.ros1.as_ref().is_some_and(Ros1Decoder::is_fast)
+    }
+
+    /// A typed extractor of `paths` for this connection's messages (CDR
+    /// only; `None` for ROS 1 or paths it does not cover).
+    pub fn projection(&self, paths: &[&str]) -> Option<Projection> {
+        match self.encoding {
+            Encoding::Cdr => Projection::compile(&self.schema, paths),
+            _ => None,
+        }
     }
 
     pub fn decode(&self, msg: &RawMessage) -> Result<Value, RosError> {

@@ -22,6 +22,7 @@ pub mod decoder;
 mod fast;
 pub mod mcap;
 pub mod msgdef;
+pub mod projection;
 #[cfg(feature = "python")]
 pub mod python;
 pub mod ros1ser;
@@ -31,6 +32,7 @@ pub mod value;
 
 pub use decoder::{Decoder, DefinitionSource};
 pub use mcap::McapBag;
+pub use projection::{Fields, Projection};
 pub use rosbag2::Rosbag2;
 pub use value::Value;
 

@@ -20,6 +20,7 @@ use serde_json::Value as Json;
 use shards::InputFile;
 
 use crate::formats::ros::decoder::{Decoder, DefinitionSource};
+use crate::formats::ros::projection::{Fields, Projection, Scratch};
 use crate::formats::ros::{self, RosError, Value};
 use crate::sources::{RecordedFrame, SourceInfo, VideoStream};
 use crate::transform::resample::{self, Grid, Signal};
@@ -60,6 +61,9 @@ fn discover(root: &Path) -> Result<Vec<String>, IngestError> {
 /// and the mapped streams it feeds.
 struct Subscriptions {
     wanted: BTreeMap<u32, (Decoder, Vec<usize>)>,
+    /// Connections that only feed mapped streams and whose fields a typed
+    /// extractor reads without decoding the whole message.
+    projected: BTreeMap<u32, Projection>,
     split_conn: Option<u32>,
     text_conn: Option<u32>,
     /// Camera connections and their position in `BagOptions::cameras`.
@@ -349,6 +353,7 @@ impl BagSource {
             .map(|d| d as &dyn DefinitionSource);
         let mut subs = Subscriptions {
             wanted: BTreeMap::new(),
+            projected: BTreeMap::new(),
             split_conn: None,
             text_conn: None,
             cameras: BTreeMap::new(),
@@ -387,7 +392,29 @@ impl BagSource {
         }
         subs.split_conn = split_conn;
         subs.text_conn = text_conn;
+        self.project(&mut subs, maps);
         Ok(subs)
+    }
+
+    /// Typed extractors for the connections that feed only mapped streams:
+    /// the paths their maps take (and the header stamp under the header
+    /// clock).
+    fn project(&self, subs: &mut Subscriptions, maps: &[&TopicMap]) {
+        for (&id, (decoder, targets)) in &subs.wanted {
+            let other_use = subs.cameras.contains_key(&id)
+                || Some(id) == subs.split_conn
+                || Some(id) == subs.text_conn;
+            if targets.is_empty() || other_use {
+                continue;
+            }
+            let mut paths: Vec<&str> = targets.iter().flat_map(|&j| maps[j].paths()).collect();
+            if self.opts.clock == Clock::Header {
+                paths.push(STAMP);
+            }
+            if let Some(p) = decoder.projection(&paths) {
+                subs.projected.insert(id, p);
+            }
+        }
     }
 
     /// One pass over the subscribed messages: every mapped stream's samples,
@@ -414,6 +441,7 @@ impl BagSource {
             frames: vec![Vec::new(); self.opts.cameras.len()],
         };
         let mut name_cache: Vec<Option<(Vec<String>, Vec<usize>)>> = vec![None; maps.len()];
+        let mut scratch = Scratch::default();
         let ids: Vec<u32> = subs.wanted.keys().copied().collect();
         for msg in bag.messages(&ids)? {
             let msg = msg?;
@@ -426,6 +454,16 @@ impl BagSource {
                 index: msg.index,
                 reason,
             };
+            if let Some(p) = subs.projected.get(&msg.conn) {
+                // A message the extractor cannot read goes to the decoder
+                // below, which names what is wrong with it.
+                if let Ok(view) = p.read(&msg.data, &mut scratch) {
+                    let t = self.message_time(&msg, &view, false).map_err(bad)?;
+                    take_streams(maps, targets, &view, t, &mut rec.streams, &mut name_cache)
+                        .map_err(bad)?;
+                    continue;
+                }
+            }
             let camera = subs.cameras.get(&msg.conn).copied();
             let only_camera = targets.is_empty()
                 && Some(msg.conn) != subs.split_conn
@@ -452,11 +490,8 @@ impl BagSource {
                     .ok_or_else(|| bad("instruction topic message has no string `data`".into()))?;
                 rec.texts.push((t, s.to_string()));
             }
-            for &j in targets {
-                let s = &mut rec.streams[j];
-                extract(maps[j], &value, &mut name_cache[j], &mut s.values).map_err(bad)?;
-                s.times.push(t);
-            }
+            take_streams(maps, targets, &value, t, &mut rec.streams, &mut name_cache)
+                .map_err(bad)?;
         }
         Ok(rec)
     }
@@ -467,14 +502,11 @@ impl BagSource {
     fn message_time(
         &self,
         msg: &ros::RawMessage,
-        value: &Value,
+        value: &impl Fields,
         unmapped: bool,
     ) -> Result<f64, String> {
         let log_t = msg.log_time as f64 * 1e-9;
-        let stamp = value
-            .path("header.stamp")
-            .and_then(Value::as_stamp_ns)
-            .map(|ns| ns as f64 * 1e-9);
+        let stamp = value.stamp_ns(STAMP).map(|ns| ns as f64 * 1e-9);
         match (self.opts.clock, stamp) {
             (Clock::LogTime, _) => Ok(log_t),
             (Clock::Header, Some(s)) => Ok(s),
@@ -631,29 +663,52 @@ fn per_frame_text(texts: &[(f64, String)], times: &[f64]) -> (Vec<String>, Vec<u
     (distinct, ids)
 }
 
+/// The stamp a message's time comes from under the header clock.
+const STAMP: &str = "header.stamp";
+
+/// One message's samples for each mapped stream it feeds, at time `t`.
+fn take_streams(
+    maps: &[&TopicMap],
+    targets: &[usize],
+    msg: &impl Fields,
+    t: f64,
+    streams: &mut [Signal],
+    name_cache: &mut [Option<(Vec<String>, Vec<usize>)>],
+) -> Result<(), String> {
+    for &j in targets {
+        let s = &mut streams[j];
+        extract(maps[j], msg, &mut name_cache[j], &mut s.values)?;
+        s.times.push(t);
+    }
+    Ok(())
+}
+
 /// Append the values `m` takes from one message.
 fn extract(
     m: &TopicMap,
-    msg: &Value,
+    msg: &impl Fields,
     names_cache: &mut Option<(Vec<String>, Vec<usize>)>,
     out: &mut Vec<f64>,
 ) -> Result<(), String> {
+    let no_field = |f: &str| format!("no field `{f}`");
     if let Some(fields) = &m.fields {
         for f in fields {
+            if !msg.has(f) {
+                return Err(no_field(f));
+            }
             let v = msg
-                .path(f)
-                .ok_or_else(|| format!("no field `{f}`"))?
-                .as_f64()
+                .number(f)
                 .ok_or_else(|| format!("field `{f}` is not a number"))?;
             out.push(v);
         }
         return Ok(());
     }
     let field = m.field.as_deref().unwrap_or_default();
+    if !msg.has(field) {
+        return Err(no_field(field));
+    }
     let arr = msg
-        .path(field)
-        .ok_or_else(|| format!("no field `{field}`"))?
-        .to_f64_vec()
+        .numbers(field)
         .ok_or_else(|| format!("field `{field}` is not numeric"))?;
     let pick = |i: usize, what: &dyn Fn() -> String| -> Result<f64, String> {
         arr.get(i).copied().ok_or_else(|| {
@@ -667,8 +722,7 @@ fn extract(
     if let Some(names) = &m.names {
         let nf = m.names_field.as_deref().unwrap_or("name");
         let have = msg
-            .path(nf)
-            .and_then(Value::to_strings)
+            .strings(nf)
             .ok_or_else(|| format!("no string array `{nf}` to look joint names up in"))?;
         let cached = names_cache.as_ref().is_some_and(|(h, _)| {
             h.len() == have.len() && h.iter().zip(&have).all(|(a, b)| a == b)
@@ -788,6 +842,40 @@ impl Source for BagSource {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The Franka recordings' config (joint names, an index map, pose
+    /// fields, header clock) on the MCAP and the ROS 1 copies.
+    fn franka(file: &str) -> (BagSource, PathBuf) {
+        let repo = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+        let cfg = crate::IngestConfig::load(&repo.join("configs/bag-franka.toml")).unwrap();
+        let mut src = cfg.sources[0].clone();
+        src.bag.as_mut().unwrap().files = Some(vec![file.to_string()]);
+        let path = src.path.join(file);
+        (BagSource::open(&src).unwrap(), path)
+    }
+
+    #[test]
+    fn mapped_cdr_topics_are_read_by_typed_extraction() {
+        let subscribed = |file: &str| {
+            let (s, path) = franka(file);
+            let bag = ros::open_bag(&path).unwrap();
+            let maps: Vec<&TopicMap> = s.opts.action.iter().chain(&s.opts.state).collect();
+            let subs = s.subscribe(bag.as_ref(), &path, &maps).unwrap();
+            let topic = |id: &u32| subs.topics[id].clone();
+            let projected: Vec<String> = subs.projected.keys().map(topic).collect();
+            (projected, subs.wanted.keys().map(topic).collect::<Vec<_>>())
+        };
+        let (projected, wanted) = subscribed("franka_mcap_zstd/franka_mcap_zstd.mcap");
+        // Every mapped topic; the instruction topic is decoded whole.
+        assert_eq!(
+            projected,
+            ["/franka/joint_states", "/franka/gripper", "/ee_pose"],
+            "{wanted:?}"
+        );
+        assert!(wanted.contains(&"/task".to_string()), "{wanted:?}");
+        // ROS 1 messages keep the ROS 1 decoder.
+        assert!(subscribed("franka_ros1.bag").0.is_empty());
+    }
 
     fn joint_state(names: &[&str], pos: &[f64]) -> Value {
         Value::Struct(vec![

@@ -99,6 +99,16 @@ pub struct BagOptions {
 pub const DEFAULT_MAX_GAP: f64 = 0.25;
 
 impl TopicMap {
+    /// The message fields this map reads.
+    pub fn paths(&self) -> Vec<&str> {
+        let mut out: Vec<&str> = self.fields.iter().flatten().map(String::as_str).collect();
+        out.extend(self.field.as_deref());
+        if self.names.is_some() {
+            out.push(self.names_field.as_deref().unwrap_or("name"));
+        }
+        out
+    }
+
     /// Values taken per message.
     pub(crate) fn width(&self) -> usize {
         self.slots_resolved().map(|v| v.len()).unwrap_or(0)

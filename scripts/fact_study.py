@@ -163,6 +163,14 @@ RUNS.update({
                             "train.weight_decay": 0.3}),
 })
 
+# The 6,000-step schedule of the shipped recipe (wd 0.1) with the lr the
+# stage-3 probe preferred (s3-flat-lr2e-3: 0.0129 vs 0.0135 at 1,500 steps).
+RUNS.update({
+    "long-s3-flat-wd0.1-lr2e-3": ("long-s3-flat-wd0.1 with peak lr 2e-3 (was 1e-3)",
+                                  {**S3, **LONG, "model.query_from_chunk": True,
+                                   "train.weight_decay": 0.1, "train.lr": 2e-3}),
+})
+
 
 def set_dotted(cfg, key, value):
     *path, last = key.split(".")

@@ -28,7 +28,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "bench"))
-from rosbags_reference import FPS, H, JOINTS, reference  # noqa: E402
+from rosbags_reference import FPS, H, JOINTS, phases  # noqa: E402
 
 PIPELINE, N = sys.argv[1], int(sys.argv[2])
 
@@ -55,12 +55,12 @@ horizon = {H}
     return cfg
 
 
-def native(bag: Path, tmp: Path, command: str) -> float:
+def native(bag: Path, tmp: Path, command: str, *extra: str) -> float:
     cfg = config(bag, tmp)
     out = tmp / "out"
     shutil.rmtree(out, ignore_errors=True)  # a finished job would be skipped, not redone
     t = time.perf_counter()
-    subprocess.run([PIPELINE, command, "--config", str(cfg), "--out", str(out), "--no-progress"],
+    subprocess.run([PIPELINE, command, "--config", str(cfg), "--out", str(out), "--no-progress", *extra],
                    check=True, stderr=subprocess.DEVNULL, stdout=subprocess.DEVNULL)
     elapsed = time.perf_counter() - t
     if command == "ingest":
@@ -70,8 +70,13 @@ def native(bag: Path, tmp: Path, command: str) -> float:
     return elapsed
 
 
+REFERENCE_PHASES = {}
+
+
 def python_reference(bag: Path, tmp: Path, write: bool) -> float:
-    return reference(bag, tmp, write)
+    took = phases(bag, tmp, write)
+    REFERENCE_PHASES.update(took)
+    return sum(took.values())
 
 
 def pyo3(bag: Path) -> float:
@@ -103,6 +108,16 @@ def main():
         for stage, nname, ns, rname, rs in rows:
             print(f"{stage:<30}{nname:<28}{ns:>9.3f}{N / ns:>12,.0f}{'1.0x':>9}")
             print(f"{'':<30}{rname:<28}{rs:>9.3f}{N / rs:>12,.0f}{rs / ns:>8.1f}x")
+        for w in (1, 2):
+            s = min(native(bag, tmp, "ingest", "--workers", str(w)) for _ in range(3))
+            print(f"{'end to end, ' + str(w) + ' worker(s)':<30}{'native pipeline ingest':<28}{s:>9.3f}"
+                  f"{N / s:>12,.0f}{rows[1][4] / s:>8.1f}x (vs the reference)")
+        total = rows[1][4]
+        print("reference end to end by phase: " + ", ".join(
+            f"{k} {v:.3f} s" for k, v in REFERENCE_PHASES.items()))
+        write = REFERENCE_PHASES["parquet write"]
+        print(f"a ratio of 20x needs the native ingest in {total / 20:.3f} s; pyarrow alone "
+              f"writes the same table in {write:.3f} s")
         p = pyo3(bag)
         print(f"{'decode through pyo3':<30}{'rosbags via pipeline':<28}{p:>9.3f}{N / p:>12,.0f}"
               f"{p / rows[0][2]:>8.1f}x (vs native stats)")

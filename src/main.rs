@@ -382,7 +382,27 @@ fn cmd_verify(dir: &Path) -> Result<ExitCode> {
     })
 }
 
+/// Shard writing allocates a few MiB per row group and column and frees
+/// them again; glibc's defaults serve each from a fresh `mmap` (or trim it
+/// back to the kernel) and every page then faults in zeroed, about a
+/// quarter of a chunk pass's time. Keeping allocations under 32 MiB in the
+/// heap and trimming only past 512 MiB reuses them instead; peak memory is
+/// what it was (bench/recording_rss.sh), freed memory just stays mapped.
+#[cfg(all(target_os = "linux", target_env = "gnu"))]
+fn reuse_large_allocations() {
+    // SAFETY: mallopt only sets allocator parameters; it is called before
+    // any other thread exists.
+    unsafe {
+        libc::mallopt(libc::M_MMAP_THRESHOLD, 32 << 20);
+        libc::mallopt(libc::M_TRIM_THRESHOLD, 512 << 20);
+    }
+}
+
+#[cfg(not(all(target_os = "linux", target_env = "gnu")))]
+fn reuse_large_allocations() {}
+
 fn main() -> ExitCode {
+    reuse_large_allocations();
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env()

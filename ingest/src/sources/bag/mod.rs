@@ -272,11 +272,19 @@ impl BagSource {
     ) -> Result<(), IngestError> {
         let path = self.path_of(r);
         let bag = ros::open_bag(&path)?;
-        self.hash_inputs(bag.as_ref(), inputs)?;
         // Streams: action maps, then state maps, each one stream.
         let maps: Vec<&TopicMap> = self.opts.action.iter().chain(&self.opts.state).collect();
-        let subs = self.subscribe(bag.as_ref(), &path, &maps)?;
-        let mut rec = self.collect(bag.as_ref(), &path, &maps, &subs)?;
+        // The checksums read every byte of the recording once more; a
+        // worker with nothing else to do reads them beside the messages.
+        let (hashed, read) = rayon::join(
+            || self.hash_inputs(bag.as_ref(), inputs),
+            || {
+                let subs = self.subscribe(bag.as_ref(), &path, &maps)?;
+                self.collect(bag.as_ref(), &path, &maps, &subs)
+            },
+        );
+        hashed?;
+        let mut rec = read?;
         sort_streams(&path, r.index, &maps, &mut rec.streams)?;
         rec.texts.sort_by(|a, b| a.0.total_cmp(&b.0));
         self.sort_frames(&path, r.index, &mut rec.frames)?;

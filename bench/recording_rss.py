@@ -2,8 +2,8 @@
 bench/recording_rss.sh).
 
 For each size, one recording written by rosbags' own writers (a ROS 2 bag
-with MCAP storage; `GB:sqlite3` a ROS 2 bag with SQLite storage, `GB:ros1` a
-ROS 1 bag):
+with MCAP storage; `GB:mcap-zstd` the same with zstd-compressed chunks,
+`GB:sqlite3` a ROS 2 bag with SQLite storage, `GB:ros1` a ROS 1 bag):
 sensor_msgs/JointState at 500 Hz (7 arm joints) and a 30 Hz
 sensor_msgs/CompressedImage camera topic whose payloads make up the size
 (200 KiB frames, the size of a 720p JPEG). `pipeline ingest` maps the
@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 import pyarrow.parquet as pq
 from rosbags.rosbag1 import Writer as Writer1
-from rosbags.rosbag2 import StoragePlugin, Writer
+from rosbags.rosbag2 import CompressionFormat, CompressionMode, StoragePlugin, Writer
 from rosbags.typesys import Stores, get_typestore
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -50,9 +50,14 @@ def open_writer(path: Path, container: str):
         bag = path.with_suffix(".bag")
         return Writer1(bag), ts, ts.serialize_ros1, bag
     ts = get_typestore(Stores.ROS2_HUMBLE)
-    plugin = {"mcap": StoragePlugin.MCAP, "sqlite3": StoragePlugin.SQLITE3}[container]
-    version = 9 if container == "mcap" else 8
-    return Writer(path, version=version, storage_plugin=plugin), ts, ts.serialize_cdr, path
+    plugin = {"mcap": StoragePlugin.MCAP, "mcap-zstd": StoragePlugin.MCAP,
+              "sqlite3": StoragePlugin.SQLITE3}[container]
+    version = 8 if container == "sqlite3" else 9
+    writer = Writer(path, version=version, storage_plugin=plugin)
+    if container == "mcap-zstd":
+        # zstd-compressed MCAP chunks, as rosbag2's default MCAP profile writes.
+        writer.set_compression(CompressionMode.STORAGE, CompressionFormat.ZSTD)
+    return writer, ts, ts.serialize_cdr, path
 
 
 def write_bag(path: Path, size_bytes: int, container: str):

@@ -612,3 +612,49 @@ fn typed_extraction_answers_what_the_decoded_message_answers_on_every_bag() {
     );
     assert!(messages > 10_000, "only {messages} messages");
 }
+
+#[test]
+fn bare_connections_give_the_same_messages_without_their_bytes_on_every_bag() {
+    let (mut bags, mut stripped) = (0usize, 0usize);
+    for bag in all_bags() {
+        let Ok(b) = open_bag(&bag) else { continue };
+        let Ok(full) = b
+            .messages(&[])
+            .and_then(|m| m.collect::<Result<Vec<_>, _>>())
+        else {
+            continue;
+        };
+        // Every other connection bare; once over all, once over a subset.
+        let ids: Vec<u32> = b.connections().iter().map(|c| c.id).collect();
+        let bare: Vec<u32> = ids.iter().copied().step_by(2).collect();
+        let subset: Vec<u32> = ids.iter().copied().take(3).collect();
+        for conns in [&[][..], &subset[..]] {
+            let want: Vec<_> = full
+                .iter()
+                .filter(|m| conns.is_empty() || conns.contains(&m.conn))
+                .map(|m| {
+                    let data = if bare.contains(&m.conn) {
+                        Vec::new()
+                    } else {
+                        m.data.clone()
+                    };
+                    (m.conn, m.log_time, m.index, data)
+                })
+                .collect();
+            let got: Vec<_> = b
+                .messages_bare(conns, &bare)
+                .unwrap()
+                .map(|m| m.map(|m| (m.conn, m.log_time, m.index, m.data)))
+                .collect::<Result<_, _>>()
+                .unwrap();
+            assert_eq!(got, want, "{}: conns {conns:?}, bare {bare:?}", short(&bag));
+            stripped += want.iter().filter(|m| bare.contains(&m.0)).count();
+        }
+        bags += 1;
+    }
+    println!("{bags} bags, {stripped} messages read bare");
+    assert!(
+        bags >= 20 && stripped > 1_000,
+        "{bags} bags, {stripped} bare messages"
+    );
+}

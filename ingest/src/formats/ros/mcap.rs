@@ -424,7 +424,13 @@ impl McapFile {
 
     /// Messages of the channels in `filter` (all if empty) in log-time
     /// order (ties in file order), as `(channel, log_time, data)`.
-    pub(crate) fn stream(&self, filter: &BTreeSet<u16>) -> Result<RawStream<'_, u16>, RosError> {
+    /// Messages on `filter`'s channels (all if empty) in log-time order,
+    /// those on `bare` channels without their bytes.
+    pub(crate) fn stream(
+        &self,
+        filter: &BTreeSet<u16>,
+        bare: &BTreeSet<u16>,
+    ) -> Result<RawStream<'_, u16>, RosError> {
         match &self.chunks {
             Some(chunks) => {
                 let mut order: Vec<&ChunkIndex> = chunks
@@ -442,6 +448,7 @@ impl McapFile {
                     next: 0,
                     heap: BinaryHeap::new(),
                     filter: filter.clone(),
+                    bare: bare.clone(),
                     failed: false,
                 }))
             }
@@ -458,7 +465,8 @@ impl McapFile {
                             ));
                         }
                         if filter.is_empty() || filter.contains(&header.channel_id) {
-                            msgs.push((header.log_time, header.channel_id, data.into_owned()));
+                            let data = payload(data, bare.contains(&header.channel_id));
+                            msgs.push((header.log_time, header.channel_id, data));
                         }
                     }
                     Ok(())
@@ -475,6 +483,7 @@ impl McapFile {
         &self,
         c: &ChunkIndex,
         filter: &BTreeSet<u16>,
+        bare: &BTreeSet<u16>,
     ) -> Result<Vec<(u64, u16, Vec<u8>)>, RosError> {
         let off = c.chunk_start_offset;
         let rec = self
@@ -508,12 +517,22 @@ impl McapFile {
                     return Err(format!("message on unknown channel {}", header.channel_id));
                 }
                 if filter.is_empty() || filter.contains(&header.channel_id) {
-                    out.push((header.log_time, header.channel_id, data.into_owned()));
+                    let data = payload(data, bare.contains(&header.channel_id));
+                    out.push((header.log_time, header.channel_id, data));
                 }
             }
             Ok(())
         })?;
         Ok(out)
+    }
+}
+
+/// A message's bytes, or none for a bare channel's.
+fn payload(data: Cow<'_, [u8]>, bare: bool) -> Vec<u8> {
+    if bare {
+        Vec::new()
+    } else {
+        data.into_owned()
     }
 }
 
@@ -680,6 +699,7 @@ struct Indexed<'a> {
     #[allow(clippy::type_complexity)]
     heap: BinaryHeap<Reverse<(u64, u64, usize, u16, Vec<u8>)>>,
     filter: BTreeSet<u16>,
+    bare: BTreeSet<u16>,
     failed: bool,
 }
 
@@ -700,7 +720,7 @@ impl Iterator for Indexed<'_> {
                 break;
             }
             self.next += 1;
-            match self.file.load_chunk(c, &self.filter) {
+            match self.file.load_chunk(c, &self.filter, &self.bare) {
                 Ok(msgs) => {
                     for (i, (t, ch, d)) in msgs.into_iter().enumerate() {
                         self.heap.push(Reverse((t, c.chunk_start_offset, i, ch, d)));
@@ -765,17 +785,23 @@ impl BagFile for McapBag {
         vec![self.file.path().to_path_buf()]
     }
     fn messages(&self, conns: &[u32]) -> Result<Messages<'_>, RosError> {
-        let mut filter = BTreeSet::new();
-        for &c in conns {
-            let id = u16::try_from(c)
-                .ok()
-                .filter(|id| self.file.channels.contains_key(id))
-                .ok_or_else(|| {
-                    RosError::unsupported(self.path(), format!("no connection with id {c}"))
-                })?;
-            filter.insert(id);
-        }
-        let stream = self.file.stream(&filter)?;
+        self.messages_bare(conns, &[])
+    }
+    fn messages_bare(&self, conns: &[u32], bare: &[u32]) -> Result<Messages<'_>, RosError> {
+        let channels = |ids: &[u32]| -> Result<BTreeSet<u16>, RosError> {
+            ids.iter()
+                .map(|&c| {
+                    u16::try_from(c)
+                        .ok()
+                        .filter(|id| self.file.channels.contains_key(id))
+                        .ok_or_else(|| {
+                            RosError::unsupported(self.path(), format!("no connection with id {c}"))
+                        })
+                })
+                .collect()
+        };
+        let (filter, bare) = (channels(conns)?, channels(bare)?);
+        let stream = self.file.stream(&filter, &bare)?;
         Ok(index_stream(Box::new(
             stream.map(|r| r.map(|(c, t, d)| (c as u32, t, d))),
         )))

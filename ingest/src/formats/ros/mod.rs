@@ -14,7 +14,7 @@
 //! [`RosError`] naming the file, the topic and the message index, never a
 //! panic or an allocation sized by an unchecked field.
 
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
 
 pub mod cdr;
@@ -153,6 +153,29 @@ pub trait BagFile: Send + Sync {
     /// Messages of the connections in `conns` (all if empty), ordered by
     /// log time; ties keep the container's order.
     fn messages(&self, conns: &[u32]) -> Result<Messages<'_>, RosError>;
+    /// The same messages, those of the connections in `bare` without their
+    /// bytes (`data` empty): a camera frame's reference needs only its time
+    /// and index, and camera payloads are most of a recording. Containers
+    /// that can leave the bytes where they are override this.
+    fn messages_bare(&self, conns: &[u32], bare: &[u32]) -> Result<Messages<'_>, RosError> {
+        Ok(strip_bare(self.messages(conns)?, bare))
+    }
+}
+
+/// `messages` with the bytes of `bare` connections' messages dropped.
+pub(crate) fn strip_bare<'a>(messages: Messages<'a>, bare: &[u32]) -> Messages<'a> {
+    if bare.is_empty() {
+        return messages;
+    }
+    let bare: BTreeSet<u32> = bare.iter().copied().collect();
+    Box::new(messages.map(move |m| {
+        m.map(|mut m| {
+            if bare.contains(&m.conn) {
+                m.data = Vec::new();
+            }
+            m
+        })
+    }))
 }
 
 /// Errors reading or decoding a recording. Each names the file and, where

@@ -619,6 +619,8 @@ struct MessageIter<'a> {
     bag: &'a Ros1Bag,
     reader: BagReader,
     keep: HashSet<u32>,
+    /// Connections whose messages are yielded without their bytes.
+    bare: HashSet<u32>,
     pending: VecDeque<&'a ChunkRef>,
     open: HashMap<usize, OpenChunk>,
     next_slot: usize,
@@ -675,8 +677,11 @@ impl MessageIter<'_> {
         let Some(e) = chunk.entries.get(chunk.next) else {
             return Ok(None);
         };
-        let msg_data = chunk.data.get(e.data.clone()).unwrap_or_default().to_vec();
         let (conn, time) = (e.conn, e.time);
+        let msg_data = match self.bare.contains(&conn) {
+            true => Vec::new(),
+            false => chunk.data.get(e.data.clone()).unwrap_or_default().to_vec(),
+        };
         chunk.next += 1;
         match chunk.entries.get(chunk.next) {
             Some(n) => self
@@ -741,6 +746,9 @@ impl BagFile for Ros1Bag {
     }
 
     fn messages(&self, conns: &[u32]) -> Result<Messages<'_>, RosError> {
+        self.messages_bare(conns, &[])
+    }
+    fn messages_bare(&self, conns: &[u32], bare: &[u32]) -> Result<Messages<'_>, RosError> {
         let known: HashSet<u32> = self.connections.iter().map(|c| c.id).collect();
         let keep: HashSet<u32> = if conns.is_empty() {
             known
@@ -761,6 +769,7 @@ impl BagFile for Ros1Bag {
             bag: self,
             reader: BagReader::open(&self.path)?,
             keep,
+            bare: bare.iter().copied().collect(),
             pending: pending.into(),
             open: HashMap::new(),
             next_slot: 0,

@@ -13,7 +13,7 @@ use std::path::{Path, PathBuf};
 use std::sync::Mutex;
 
 use super::mcap::McapFile;
-use super::{BagFile, Connection, Encoding, Messages, RawMessage, RosError};
+use super::{strip_bare, BagFile, Connection, Encoding, Messages, RawMessage, RosError};
 
 /// A stream of `(connection, log_time, data)` in log-time order.
 pub(crate) type RawStream<'a, C> =
@@ -405,6 +405,9 @@ impl BagFile for Rosbag2 {
         }
     }
     fn messages(&self, conns: &[u32]) -> Result<Messages<'_>, RosError> {
+        self.messages_bare(conns, &[])
+    }
+    fn messages_bare(&self, conns: &[u32], bare: &[u32]) -> Result<Messages<'_>, RosError> {
         for &c in conns {
             if c as usize >= self.connections.len() {
                 return Err(RosError::unsupported(
@@ -426,8 +429,14 @@ impl BagFile for Rosbag2 {
                     if filter.is_empty() && !want.is_empty() {
                         continue;
                     }
+                    // Per-message zstd must still be undone (and checked).
+                    let bare_channels: BTreeSet<u16> = map
+                        .iter()
+                        .filter(|(_, c)| !self.message_zstd && bare.contains(c))
+                        .map(|(&ch, _)| ch as u16)
+                        .collect();
                     let map = map.clone();
-                    let s = f.stream(&filter)?;
+                    let s = f.stream(&filter, &bare_channels)?;
                     streams.push(Box::new(s.map(move |r| {
                         r.map(|(ch, t, d)| {
                             (map.get(&(ch as i64)).copied().unwrap_or(u32::MAX), t, d)
@@ -452,15 +461,17 @@ impl BagFile for Rosbag2 {
         let merged = merge_streams(streams);
         if self.message_zstd {
             let path = self.path.clone();
-            return Ok(index_stream(Box::new(merged.map(move |r| {
+            let unzipped = index_stream(Box::new(merged.map(move |r| {
                 r.and_then(|(c, t, d)| {
                     zstd_bounded(&d, MAX_MESSAGE)
                         .map(|d| (c, t, d))
                         .map_err(|e| RosError::container(&path, 0, format!("message zstd: {e}")))
                 })
-            }))));
+            })));
+            return Ok(strip_bare(unzipped, bare));
         }
-        Ok(index_stream(merged))
+        // SQLite storage reads every selected row's bytes.
+        Ok(strip_bare(index_stream(merged), bare))
     }
 }
 

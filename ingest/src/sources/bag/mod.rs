@@ -72,6 +72,25 @@ struct Subscriptions {
     topics: BTreeMap<u32, String>,
 }
 
+impl Subscriptions {
+    /// Camera connections that feed nothing else, under the log clock: the
+    /// log time is all their messages give, so they are read without bytes.
+    fn bare(&self, clock: Clock) -> Vec<u32> {
+        if clock != Clock::LogTime {
+            return Vec::new();
+        }
+        self.cameras
+            .keys()
+            .copied()
+            .filter(|c| {
+                self.wanted.get(c).is_some_and(|(_, t)| t.is_empty())
+                    && Some(*c) != self.split_conn
+                    && Some(*c) != self.text_conn
+            })
+            .collect()
+    }
+}
+
 /// What one pass over a recording collected, before resampling.
 struct Recorded {
     streams: Vec<Signal>,
@@ -451,7 +470,8 @@ impl BagSource {
         let mut name_cache: Vec<Option<(Vec<String>, Vec<usize>)>> = vec![None; maps.len()];
         let mut scratch = Scratch::default();
         let ids: Vec<u32> = subs.wanted.keys().copied().collect();
-        for msg in bag.messages(&ids)? {
+        let bare = subs.bare(self.opts.clock);
+        for msg in bag.messages_bare(&ids, &bare)? {
             let msg = msg?;
             let Some((decoder, targets)) = subs.wanted.get(&msg.conn) else {
                 continue;
@@ -473,11 +493,8 @@ impl BagSource {
                 }
             }
             let camera = subs.cameras.get(&msg.conn).copied();
-            let only_camera = targets.is_empty()
-                && Some(msg.conn) != subs.split_conn
-                && Some(msg.conn) != subs.text_conn;
-            if let (Some(k), true, Clock::LogTime) = (camera, only_camera, self.opts.clock) {
-                // The log time is all a frame reference needs: no decoding.
+            if let (Some(k), true) = (camera, bare.contains(&msg.conn)) {
+                // The log time is all a frame reference needs: no bytes.
                 rec.frames[k].push(recorded_frame(&msg, msg.log_time as f64 * 1e-9));
                 continue;
             }

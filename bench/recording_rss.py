@@ -3,7 +3,9 @@ bench/recording_rss.sh).
 
 For each size, one recording written by rosbags' own writers (a ROS 2 bag
 with MCAP storage; `GB:mcap-zstd` the same with zstd-compressed chunks,
-`GB:sqlite3` a ROS 2 bag with SQLite storage, `GB:ros1` a ROS 1 bag):
+`GB:sqlite3` a ROS 2 bag with SQLite storage, `GB:ros1` a ROS 1 bag; a
+`+cam` suffix, as in `1:mcap+cam`, also maps the camera topic as frame
+references, which the rosbags reference does not make, so it is skipped):
 sensor_msgs/JointState at 500 Hz (7 arm joints) and a 30 Hz
 sensor_msgs/CompressedImage camera topic whose payloads make up the size
 (200 KiB frames, the size of a 720p JPEG). `pipeline ingest` maps the
@@ -98,7 +100,7 @@ def write_bag(path: Path, size_bytes: int, container: str):
     return bag, n_joint
 
 
-def config(bag: Path, tmp: Path) -> Path:
+def config(bag: Path, tmp: Path, camera: bool = False) -> Path:
     cfg = tmp / "recording.toml"
     names = json.dumps(JOINTS)
     cfg.write_text(f"""
@@ -110,6 +112,7 @@ embodiment = "franka_panda"
 fps = {FPS}
 instruction = "benchmark"
 [sources.bag]
+{'cameras = ["/camera/color/image_raw/compressed"]' if camera else ''}
 [[sources.bag.action]]
 topic = "/franka/joint_states"
 field = "position"
@@ -128,16 +131,20 @@ def main():
     rows = []
     for spec in sizes.split(","):
         gb, container = (spec.split(":") + ["mcap"])[:2]
+        container, camera = container.removesuffix("+cam"), container.endswith("+cam")
         t = time.time()
         bag, n_joint = write_bag(work / f"rec_{gb}gb_{container}", int(float(gb) * 2**30), container)
         files = [bag] if bag.is_file() else list(bag.iterdir())
         size = sum(f.stat().st_size for f in files)
         print(f"{size / 2**30:.2f} GiB {container} recording ({n_joint} joint states) written in "
               f"{time.time() - t:.0f} s", flush=True)
-        cfg = config(bag, work)
+        cfg = config(bag, work, camera)
+        container += "+cam" if camera else ""
         for name, path in labelled:
             out = work / "out"
             shutil.rmtree(out, ignore_errors=True)
+            if path == "rosbags" and camera:
+                continue  # the reference has no frame references to make
             if path == "rosbags":
                 rss, secs = measured([sys.executable, str(Path(__file__).parent / "rosbags_reference.py"),
                                       str(bag), str(out)])
@@ -155,11 +162,11 @@ def main():
         else:
             shutil.rmtree(bag)
         shutil.rmtree(work / "out", ignore_errors=True)
-    print(f"\n{'binary':<12}{'container':<10}{'GiB':>7}{'joint states':>14}{'peak RSS MiB':>14}"
+    print(f"\n{'binary':<18}{'container':<15}{'GiB':>7}{'joint states':>14}{'peak RSS MiB':>14}"
           f"{'seconds':>9}")
     for r in rows:
-        print(f"{r['binary']:<12}{r['container']:<10}{r['bag_gib']:>7.2f}{r['joint_states']:>14,}"
-              f"{r['peak_rss_mib']:>14.1f}{r['seconds']:>9.1f}")
+        print(f"{r['binary']:<18}{r['container']:<15}{r['bag_gib']:>7.2f}{r['joint_states']:>14,}"
+              f"{r['peak_rss_mib']:>14.1f}{r['seconds']:>9.2f}")
     (work / "recording_rss.json").write_text(json.dumps(rows, indent=1) + "\n")
 
 

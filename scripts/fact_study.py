@@ -171,6 +171,16 @@ RUNS.update({
                                    "train.weight_decay": 0.1, "train.lr": 2e-3}),
 })
 
+# Slots the embodiment does not fill: by default they get noise and no loss,
+# so under mean decode (z = 0) the decoder meets in them whatever its
+# untrained velocities integrate to. "zero" keeps them at 0 in training too.
+RUNS.update({
+    "long-s3-flat-wd0.1-unfilled-zero": (
+        "long-s3-flat-wd0.1 with unfilled slots at zero noise and a zero velocity target",
+        {**S3, **LONG, "model.query_from_chunk": True, "train.weight_decay": 0.1,
+         "train.unfilled_slots": "zero"}),
+})
+
 
 def set_dotted(cfg, key, value):
     *path, last = key.split(".")

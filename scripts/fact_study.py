@@ -181,6 +181,15 @@ RUNS.update({
          "train.unfilled_slots": "zero"}),
 })
 
+# An EMA of the weights over the long schedule: at 1,500 steps it lagged a
+# model still improving fast (s3-flat-ema); the 6,000-step runs end in the
+# regime where the validation episodes stop improving.
+RUNS.update({
+    "long-s3-flat-wd0.1-ema": ("long-s3-flat-wd0.1 evaluated with an EMA of the weights (decay 0.999)",
+                               {**S3, **LONG, "model.query_from_chunk": True,
+                                "train.weight_decay": 0.1, "train.ema_decay": 0.999}),
+})
+
 
 def set_dotted(cfg, key, value):
     *path, last = key.split(".")

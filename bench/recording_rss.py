@@ -16,7 +16,8 @@ runs on the same bag, side by side, then the bag is deleted.
 
 Usage: recording_rss.py WORK_DIR SIZES_GB BIN [BIN ...]
   SIZES_GB  comma-separated, e.g. 1,4,10 or 1:ros1,1:sqlite3
-  BIN       a pipeline binary, or NAME=PATH to label it, or `rosbags`: the
+  BIN       a pipeline binary, or NAME=PATH to label it, or `workers=1,2` (the
+            last binary again with each --workers), or `rosbags`: the
             rosbags + numpy + pyarrow reference (bench/rosbags_reference.py)
             on the same recording, end to end into one chunk shard
 Prints a table and writes WORK_DIR/recording_rss.json.
@@ -128,6 +129,12 @@ def main():
     work, sizes, bins = Path(sys.argv[1]).resolve(), sys.argv[2], sys.argv[3:]
     work.mkdir(parents=True, exist_ok=True)
     labelled = [b.split("=", 1) if "=" in b else (Path(b).name, b) for b in bins]
+    # `workers=N,M`: the last binary (this build) again with --workers N, M.
+    workers = [w for name, w in labelled if name == "workers"]
+    labelled = [(n, p, []) for n, p in labelled if n != "workers"]
+    base_name, base_path, _ = labelled[-1]
+    for w in ",".join(workers).split(",") if workers else []:
+        labelled.append((f"{base_name} -w {w}", base_path, ["--workers", w]))
     rows = []
     for spec in sizes.split(","):
         gb, container = (spec.split(":") + ["mcap"])[:2]
@@ -140,7 +147,7 @@ def main():
               f"{time.time() - t:.0f} s", flush=True)
         cfg = config(bag, work, camera)
         container += "+cam" if camera else ""
-        for name, path in labelled:
+        for name, path, extra in labelled:
             out = work / "out"
             shutil.rmtree(out, ignore_errors=True)
             if path == "rosbags" and camera:
@@ -151,7 +158,7 @@ def main():
                 chunks = pq.read_metadata(out / "reference.parquet").num_rows
             else:
                 rss, secs = measured([path, "ingest", "--config", str(cfg), "--out", str(out),
-                                      "--no-progress"])
+                                      "--no-progress", *extra])
                 chunks = json.loads((out / "manifest.json").read_text())["total_rows"]
             rows.append({"binary": name, "container": container, "bag_gib": round(size / 2**30, 3),
                          "joint_states": n_joint, "peak_rss_mib": round(rss, 1),

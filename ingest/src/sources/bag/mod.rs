@@ -73,6 +73,11 @@ struct Subscriptions {
 }
 
 impl Subscriptions {
+    /// Whether connection `id` is the split marker or the instruction text.
+    fn is_marker(&self, id: u32) -> bool {
+        Some(id) == self.split_conn || Some(id) == self.text_conn
+    }
+
     /// Camera connections that feed nothing else, under the log clock: the
     /// log time is all their messages give, so they are read without bytes.
     fn bare(&self, clock: Clock) -> Vec<u32> {
@@ -82,10 +87,8 @@ impl Subscriptions {
         self.cameras
             .keys()
             .copied()
-            .filter(|c| {
-                self.wanted.get(c).is_some_and(|(_, t)| t.is_empty())
-                    && Some(*c) != self.split_conn
-                    && Some(*c) != self.text_conn
+            .filter(|&c| {
+                self.wanted.get(&c).is_some_and(|(_, t)| t.is_empty()) && !self.is_marker(c)
             })
             .collect()
     }
@@ -428,10 +431,7 @@ impl BagSource {
     /// clock).
     fn project(&self, subs: &mut Subscriptions, maps: &[&TopicMap]) {
         for (&id, (decoder, targets)) in &subs.wanted {
-            let other_use = subs.cameras.contains_key(&id)
-                || Some(id) == subs.split_conn
-                || Some(id) == subs.text_conn;
-            if targets.is_empty() || other_use {
+            if targets.is_empty() || subs.cameras.contains_key(&id) || subs.is_marker(id) {
                 continue;
             }
             let mut paths: Vec<&str> = targets.iter().flat_map(|&j| maps[j].paths()).collect();

@@ -266,17 +266,7 @@ fn every_job_kind_survives_crashes_anywhere() {
 
     // A recording whose chunk pass is split into ranges (its episodes kept
     // between the passes): the franka bag at 20 chunk starts per unit.
-    let bag_cfg = t.path().join("bag.toml");
-    let committed = std::fs::read_to_string(repo().join("configs/bag-franka.toml"))
-        .unwrap()
-        .replace("\"../tests/", &format!("\"{}/tests/", repo().display()));
-    let at = committed.find("[[sources]]").unwrap();
-    let ranged = format!(
-        "{}[units]\nframes_per_unit = 20\n\n{}",
-        &committed[..at],
-        &committed[at..]
-    );
-    std::fs::write(&bag_cfg, ranged).unwrap();
+    let bag_cfg = ranged_franka_config(t.path(), 20);
     let bag_ref = t.path().join("ref-bag");
     let o = ingest(&bag_cfg, &bag_ref, &[]);
     assert!(o.status.success(), "{}", text(&o));

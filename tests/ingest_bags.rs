@@ -183,17 +183,9 @@ fn records_of(ds: &Path) -> (Vec<arrow_array::RecordBatch>, serde_json::Value) {
 fn a_recording_split_into_ranges_gives_the_records_of_one_unit_and_survives_a_crash() {
     let t = tempfile::tempdir().unwrap();
     let one = config_from(t.path(), "bag-franka.toml", &[]);
-    let text_of = std::fs::read_to_string(&one).unwrap();
     // 20 start frames per chunk unit: the recording's two episodes (105
     // frames) become 6 range units.
-    let ranged = t.path().join("ranged.toml");
-    let at = text_of.find("[[sources]]").unwrap();
-    let cfg = format!(
-        "{}[units]\nframes_per_unit = 20\n\n{}",
-        &text_of[..at],
-        &text_of[at..]
-    );
-    std::fs::write(&ranged, cfg).unwrap();
+    let ranged = ranged_franka_config(t.path(), 20);
     let (a, b) = (t.path().join("one"), t.path().join("ranged"));
     assert!(ingest(&one, &a, &[]).status.success());
     let o = ingest(&ranged, &b, &[]);
@@ -218,7 +210,8 @@ fn a_recording_split_into_ranges_gives_the_records_of_one_unit_and_survives_a_cr
     // first two ranges are done), then resumed: the files of the
     // uninterrupted ranged run, byte for byte.
     let c = t.path().join("crashed");
-    let o = job_command_env(&ranged, &c, ("PIPELINE_CRASH_AT", "shard.before_publish:3"));
+    let crash = [("PIPELINE_CRASH_AT", "shard.before_publish:3")];
+    let o = job_command_env("ingest", &ranged, &c, &["--workers", "1"], &crash);
     assert!(!o.status.success(), "the crash point was not reached");
     let o = ingest(&ranged, &c, &[]);
     assert!(o.status.success(), "{}", text(&o));
@@ -228,21 +221,6 @@ fn a_recording_split_into_ranges_gives_the_records_of_one_unit_and_survives_a_cr
         text(&o)
     );
     assert_eq!(dataset_files(&c), dataset_files(&b));
-}
-
-fn job_command_env(cfg: &Path, out: &Path, env: (&str, &str)) -> std::process::Output {
-    pipeline()
-        .args([
-            "ingest",
-            "--config",
-            cfg.to_str().unwrap(),
-            "--out",
-            out.to_str().unwrap(),
-        ])
-        .args(["--no-progress", "--workers", "1"])
-        .env(env.0, env.1)
-        .output()
-        .unwrap()
 }
 
 #[test]

@@ -46,6 +46,17 @@ pub fn ingest(cfg: &Path, out: &Path, extra: &[&str]) -> Output {
 /// `pipeline CMD --config CFG --out OUT --no-progress EXTRA...` for any
 /// config-driven job subcommand.
 pub fn job_command(cmd: &str, cfg: &Path, out: &Path, extra: &[&str]) -> Output {
+    job_command_env(cmd, cfg, out, extra, &[])
+}
+
+/// [`job_command`] with environment variables set (crash points, delays).
+pub fn job_command_env(
+    cmd: &str,
+    cfg: &Path,
+    out: &Path,
+    extra: &[&str],
+    env: &[(&str, &str)],
+) -> Output {
     let mut args = vec![
         cmd,
         "--config",
@@ -55,7 +66,29 @@ pub fn job_command(cmd: &str, cfg: &Path, out: &Path, extra: &[&str]) -> Output 
         "--no-progress",
     ];
     args.extend_from_slice(extra);
-    run(&args)
+    pipeline()
+        .args(&args)
+        .envs(env.iter().copied())
+        .output()
+        .expect("pipeline runs")
+}
+
+/// configs/bag-franka.toml (its recordings under this repo's tests/) with
+/// the chunk pass split into units of `frames_per_unit` chunk starts,
+/// written to `dir/bag-franka-ranged.toml`.
+pub fn ranged_franka_config(dir: &Path, frames_per_unit: u64) -> PathBuf {
+    let committed = std::fs::read_to_string(repo().join("configs/bag-franka.toml"))
+        .unwrap()
+        .replace("\"../tests/", &format!("\"{}/tests/", repo().display()));
+    let at = committed.find("[[sources]]").unwrap();
+    let ranged = format!(
+        "{}[units]\nframes_per_unit = {frames_per_unit}\n\n{}",
+        &committed[..at],
+        &committed[at..]
+    );
+    let p = dir.join("bag-franka-ranged.toml");
+    std::fs::write(&p, ranged).unwrap();
+    p
 }
 
 /// `tests/python/check_frames.py IMAGES ROOT MAX_SIDE`: the images dataset

@@ -633,6 +633,20 @@ impl ChunkJob<'_> {
             ),
         })
     }
+
+    /// A chunk unit's part and the statistics unit whose chunks it writes.
+    fn part_of(&self, unit: &UnitSpec) -> Result<(ChunkPart, &UnitSpec), UnitFailure> {
+        let (part, id) = ChunkPart::of(unit)?;
+        let stats_unit = self
+            .plan
+            .units
+            .get(id as usize)
+            .filter(|u| u.id == id)
+            .ok_or_else(|| {
+                UnitFailure::new(format!("bad unit payload: no statistics unit {id}"))
+            })?;
+        Ok((part, stats_unit))
+    }
 }
 
 impl Job for ChunkJob<'_> {
@@ -658,11 +672,11 @@ impl Job for ChunkJob<'_> {
         Ok(self.units.clone())
     }
     fn run_unit(&self, unit: &UnitSpec, ctx: &UnitContext) -> Result<UnitOutput, UnitFailure> {
-        let (part, stats_id) = ChunkPart::of(unit)?;
+        let (part, stats_unit) = self.part_of(unit)?;
+        let stats_id = stats_unit.id;
         if let Some(f) = self.skipped(stats_id) {
             return Err(f);
         }
-        let stats_unit = &self.plan.units[stats_id as usize];
         let (si, eps) = self.plan.unit_episodes(stats_unit)?;
         let src = &self.plan.sources[si];
         let cfg = &self.plan.cfg;
@@ -786,12 +800,9 @@ impl Job for ChunkJob<'_> {
             let data: ChunkUnitData = serde_json::from_value(d.output.data.clone())
                 .map_err(|e| JobError::Commit(format!("unit {}: {e}", d.unit)))?;
             if let Some(unit) = self.units.iter().find(|u| u.id == d.unit) {
-                let (_, stats_id) = ChunkPart::of(unit)
-                    .map_err(|e| JobError::Commit(format!("unit {}: {e}", d.unit)))?;
-                let stats_unit = &self.plan.units[stats_id as usize];
                 let (si, _) = self
-                    .plan
-                    .unit_episodes(stats_unit)
+                    .part_of(unit)
+                    .and_then(|(_, stats_unit)| self.plan.unit_episodes(stats_unit))
                     .map_err(|e| JobError::Commit(format!("unit {}: {e}", d.unit)))?;
                 merge_counts(&mut counts[si], &data.counts);
             }

@@ -6,6 +6,7 @@ Usage: fast_bench.py WORK_DIR   (reads train.npy, all.npy, rust.json)
 """
 
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -76,6 +77,34 @@ def main():
         rs = r["fast_encode_s"] + r["fast_decode_s"]
         line += f"{n / rs:>14.0f}{fe / rs:>7.1f}x"
     print(line)
+    pq_section(work, rust, n)
+
+
+def pq_section(work, rust, n):
+    """PCA+PQ (L = 16, K = 4096): Rust against the numpy coder of
+    vla_stream.pq on the same chunks, and against Rust FAST."""
+    sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "python"))
+    from vla_stream.pq import PqTokenizer
+
+    tok = PqTokenizer.load(os.path.join(work, "pq"))
+    act = np.load(os.path.join(work, "all.npy"))
+    full = np.zeros((len(act), tok.horizon, tok.slots), dtype=np.float32)
+    full[:, :, tok.active] = act
+    codes, enc_s = timed(lambda: tok.encode(full))
+    _, dec_s = timed(lambda: tok.decode(codes))
+    print(f"PCA+PQ fit (rust): {rust['pq_fit_s']:.1f} s")
+    head = f"{'chunks/s':<16}{'numpy':>12}"
+    for r in rust["runs"]:
+        head += f"{'rust ' + str(r['threads']) + 't':>14}{'ratio':>8}{'vs FAST':>9}"
+    print(head)
+    for label, py_s, key, fast_key in [
+        ("PCA+PQ encode", enc_s, "pq_encode_s", "fast_encode_s"),
+        ("PCA+PQ decode", dec_s, "pq_decode_s", "fast_decode_s"),
+    ]:
+        line = f"{label:<16}{n / py_s:>12.0f}"
+        for r in rust["runs"]:
+            line += f"{n / r[key]:>14.0f}{py_s / r[key]:>7.1f}x{r[fast_key] / r[key]:>8.1f}x"
+        print(line)
 
 
 if __name__ == "__main__":

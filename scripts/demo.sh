@@ -11,7 +11,7 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 scripts/setup.sh
 source scripts/env.sh
-cargo build --release -q
+cargo build --release --locked -q
 bin="$CARGO_TARGET_DIR/release/pipeline"
 "$bin" ingest --config configs/demo-g1.toml --out out/demo-g1 "$@"
 "$bin" shards verify out/demo-g1

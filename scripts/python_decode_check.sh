@@ -8,8 +8,8 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 scripts/setup.sh
 source scripts/env.sh
-cargo build --locked -q --bin pipeline
-bin="$CARGO_TARGET_DIR/debug/pipeline"
+cargo build --release --locked -q --bin pipeline
+bin="$CARGO_TARGET_DIR/release/pipeline"
 model="${1:-models/fact-g1-L16}"
 work=$(mktemp -d)
 trap 'rm -rf "$work"' EXIT

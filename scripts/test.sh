@@ -11,5 +11,7 @@ source scripts/env.sh
 cargo fmt --all -- --check
 host=$(rustc -vV | sed -n 's/^host: //p' | tr 'a-z-' 'A-Z_')
 export "CARGO_TARGET_${host}_RUNNER=$PWD/scripts/test-watchdog.sh"
-cargo nextest run --workspace --locked --no-tests=warn
-cargo test --workspace --locked --doc
+# The release profile, the one scripts/demo.sh builds: a machine that ran
+# the demo starts the tests warm, and the reverse (Cargo.toml, [profile]).
+cargo nextest run --workspace --locked --release --no-tests=warn
+cargo test --workspace --locked --release --doc

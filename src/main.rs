@@ -59,10 +59,14 @@ enum Cmd {
     },
     /// Train the FACT action tokenizer on an action-chunk dataset (resumable).
     TrainTokenizer(tokenize_cmd::TrainTokenizerArgs),
-    /// Encode an action-chunk dataset into action-code shards with a FACT checkpoint.
+    /// Encode an action-chunk dataset into action-code shards with a FACT
+    /// checkpoint or a PCA+PQ model.
     Tokenize(tokenize_cmd::TokenizeArgs),
-    /// Score a trained tokenizer (FACT, VQ, FAST, binning) on a chunk dataset's
-    /// validation or test episodes.
+    /// Fit the classical tokenizer (PCA + product quantization) on an
+    /// action-chunk dataset's training episodes.
+    FitTokenizer(tokenize_cmd::FitTokenizerArgs),
+    /// Score a trained tokenizer (FACT, VQ, FAST, binning, PCA+PQ) on a chunk
+    /// dataset's validation or test episodes.
     EvalTokenizer(tokenize_cmd::EvalTokenizerArgs),
     /// Decode action-code shards back to action chunks (normalized and robot units).
     Decode(tokenize_cmd::DecodeArgs),
@@ -87,10 +91,10 @@ enum Cmd {
     /// Multiple-choice embodied reasoning questions from an action-chunk
     /// dataset's annotations: training vqa shards and held-out ERIQ files.
     MakeEriq(mix_cmd::EriqArgs),
-    /// Score a model's answers on reasoning benchmarks (`eval eriq`).
     /// SQL over a shard dataset, scanned lazily (polars): counts per
     /// embodiment / task / episode, episode lengths, code usage.
     Query(query_cmd::QueryArgs),
+    /// Score a model's answers on reasoning benchmarks (`eval eriq`).
     Eval {
         #[command(subcommand)]
         cmd: eval_cmd::EvalCmd,
@@ -431,6 +435,7 @@ fn main() -> ExitCode {
         } => inspect::inspect(dir, *rows),
         Cmd::TrainTokenizer(a) => tokenize_cmd::cmd_train_tokenizer(a),
         Cmd::Tokenize(a) => tokenize_cmd::cmd_tokenize(a),
+        Cmd::FitTokenizer(a) => tokenize_cmd::cmd_fit_tokenizer(a),
         Cmd::EvalTokenizer(a) => tokenize_cmd::cmd_eval_tokenizer(a),
         Cmd::Decode(a) => tokenize_cmd::cmd_decode(a),
         Cmd::Report { cmd } => report_cmd::cmd_report(cmd),

@@ -38,8 +38,8 @@ pub struct TrainTokenizerArgs {
 
 #[derive(Args)]
 pub struct TokenizeArgs {
-    /// FACT checkpoint directory: a train-tokenizer --out, or one of its
-    /// checkpoints/step-* directories.
+    /// Model folder: a train-tokenizer --out (FACT/VQ) or one of its
+    /// checkpoints/step-* directories, or a fit-tokenizer --out (PCA+PQ).
     #[arg(long)]
     model: PathBuf,
     /// The action_chunks dataset to encode.
@@ -175,9 +175,74 @@ pub fn cmd_tokenize(a: &TokenizeArgs) -> Result<ExitCode> {
 }
 
 #[derive(Args)]
+pub struct FitTokenizerArgs {
+    /// The action_chunks dataset (one embodiment).
+    #[arg(long)]
+    data: PathBuf,
+    /// Output model folder.
+    #[arg(long)]
+    out: PathBuf,
+    /// Tokens per chunk (L).
+    #[arg(long, default_value_t = 16)]
+    tokens: usize,
+    /// Entries of each token's codebook: the vocabulary (K).
+    #[arg(long, default_value_t = 4096)]
+    codebook: usize,
+    /// Principal axes kept (0 = 8 per token).
+    #[arg(long, default_value_t = 0)]
+    coefficients: usize,
+    /// How axes are dealt to tokens: balanced, round_robin or contiguous.
+    #[arg(long, default_value = "balanced")]
+    deal: String,
+    /// Lloyd iterations of each codebook's k-means.
+    #[arg(long, default_value_t = 40)]
+    iterations: usize,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Episodes held out for validation and test (the FACT checkpoints' split).
+    #[arg(long, default_value_t = 0.1)]
+    val_fraction: f64,
+    #[arg(long, default_value_t = 0.1)]
+    test_fraction: f64,
+}
+
+pub fn cmd_fit_tokenizer(a: &FitTokenizerArgs) -> Result<ExitCode> {
+    let deal =
+        serde_json::from_value(serde_json::Value::String(a.deal.clone())).with_context(|| {
+            format!(
+                "--deal must be balanced, round_robin or contiguous, got {:?}",
+                a.deal
+            )
+        })?;
+    let cfg = tokenize::FitConfig {
+        pq: tokenize::baselines::PqConfig {
+            tokens: a.tokens,
+            codebook: a.codebook,
+            coefficients: a.coefficients,
+            deal,
+            iterations: a.iterations,
+            seed: a.seed,
+        },
+        val_fraction: a.val_fraction,
+        test_fraction: a.test_fraction,
+    };
+    let r = tokenize::fit_tokenizer(&cfg, &a.data, &a.out)?;
+    println!(
+        "fitted {} on {} chunks ({} training episodes) in {:.1} s; kept axes hold {:.4}% of the variance",
+        r.tokenizer,
+        r.train_chunks,
+        r.train_episodes,
+        r.fit_s,
+        100.0 * r.variance_kept
+    );
+    println!("  model: {}", r.out.display());
+    Ok(ExitCode::SUCCESS)
+}
+
+#[derive(Args)]
 pub struct EvalTokenizerArgs {
-    /// Model folder: a train-tokenizer output (FACT or VQ), or a FAST /
-    /// binning folder (fit-tokenizer, report models).
+    /// Model folder: a train-tokenizer output (FACT or VQ), a fit-tokenizer
+    /// output (PCA+PQ), or a FAST / binning folder (report models).
     #[arg(long)]
     model: PathBuf,
     /// The action_chunks dataset to score on.

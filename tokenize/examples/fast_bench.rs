@@ -1,14 +1,15 @@
-//! Rust side of `bench/fast_bench.sh`: fits FAST on the train split of a
-//! chunk dataset, then times encode and decode of every chunk (FAST and
-//! uniform binning) on one thread and on all cores. Writes the active-slot
-//! chunks as `.npy` for the Python reference and prints one JSON object.
+//! Rust side of `bench/fast_bench.sh`: fits FAST and PCA+PQ (L = 16,
+//! K = 4096) on the train split of a chunk dataset, then times encode and
+//! decode of every chunk (FAST, uniform binning and PCA+PQ) on one thread
+//! and on all cores. Writes the active-slot chunks as `.npy` and the PCA+PQ
+//! model for the Python references and prints one JSON object.
 //!
 //! Usage: fast_bench CHUNKS_DIR WORK_DIR
 
 use std::path::Path;
 use std::time::Instant;
 
-use tokenize::baselines::{Binning, Fast, FastConfig};
+use tokenize::baselines::{Binning, Fast, FastConfig, Pq, PqConfig};
 use tokenize::{ActionTokenizer, ChunkDataset, OwnedChunks};
 
 fn write_npy_f32(path: &Path, shape: [usize; 3], c: &OwnedChunks, active: &[usize]) {
@@ -53,6 +54,9 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let (fast, fit_s) = timed(|| Fast::fit(&cfg, &train.batch()));
     let fast = fast?;
     let bin = Binning::fit(256, &train.batch())?;
+    let (pq, pq_fit_s) = timed(|| Pq::fit(&PqConfig::default(), &train.batch()));
+    let pq = pq?;
+    pq.save(&work.join("pq"))?;
     let active = fast.active_slots().to_vec();
     write_npy_f32(
         &work.join("train.npy"),
@@ -82,6 +86,10 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             let bcodes = bcodes?;
             let (bdec, bdec_s) = timed(|| bin.decode(&bcodes, 0));
             bdec?;
+            let (pcodes, penc_s) = timed(|| pq.encode(&all.batch()));
+            let pcodes = pcodes?;
+            let (pdec, pdec_s) = timed(|| pq.decode(&pcodes, 0));
+            pdec?;
             Ok(serde_json::json!({
                 "threads": threads,
                 "fast_encode_s": enc_s,
@@ -90,6 +98,8 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
                 "fast_decode_failures": failed,
                 "binning_encode_s": benc_s,
                 "binning_decode_s": bdec_s,
+                "pq_encode_s": penc_s,
+                "pq_decode_s": pdec_s,
             }))
         })?;
         runs.push(r);
@@ -101,6 +111,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         "active_dims": active.len(),
         "vocab_size": fast.vocab_size(),
         "fast_fit_s": fit_s,
+        "pq_fit_s": pq_fit_s,
         "runs": runs,
     });
     println!("{out}");

@@ -1,6 +1,6 @@
-//! `pipeline tokenize`: an `action_chunks` dataset encoded by a trained FACT
-//! checkpoint into an `action_codes` dataset, as a resumable job
-//! (`tokenize.codes`).
+//! `pipeline tokenize`: an `action_chunks` dataset encoded by a fixed-length
+//! tokenizer (a FACT/VQ checkpoint or a PCA+PQ model, [`CodeModel`]) into an
+//! `action_codes` dataset, as a resumable job (`tokenize.codes`).
 //!
 //! Units are consecutive row ranges of the chunk dataset (`rows_per_unit`
 //! rows each). A unit reads its rows in order, encodes them in batches of
@@ -12,9 +12,10 @@
 //!
 //! The record kind `action_codes` (schema, attrs, readers) is
 //! `records::codes`, documented in FORMAT.md. `provenance.inputs`:
-//! `chunks/manifest.json`, `chunks/stats.json`, `model/config.json`,
-//! `model/model.safetensors` and, when present, `model/stats.json`, each
-//! with size and xxh3.
+//! `chunks/manifest.json`, `chunks/stats.json`, the model's files
+//! (`model/config.json` and `model/model.safetensors`, or `model/pq.json` and
+//! `model/pq.safetensors`) and, when present, `model/stats.json`, each with
+//! size and xxh3.
 //!
 //! # Determinism
 //!
@@ -47,8 +48,9 @@ use serde_json::{json, Value};
 use shards::{InputFile, RecordKind, ShardLimits, ShardWriter, WrittenShard};
 
 use crate::chunk_data::{data_err, ChunkDataset};
+use crate::code_model::CodeModel;
 use crate::row_units;
-use crate::{ActionTokenizer, ChunkBatch, Fact, TokenizeError};
+use crate::{ChunkBatch, TokenizeError};
 
 /// Job folder of the tokenize job inside the codes dataset.
 pub const CODES_JOB_DIR: &str = "tokenize";
@@ -101,7 +103,7 @@ fn file_input(path: &Path, name: &str) -> Result<InputFile, TokenizeError> {
 
 /// The `tokenize.codes` job.
 pub struct CodesJob<'a> {
-    fact: &'a Fact,
+    model: &'a CodeModel,
     chunks: &'a ChunkDataset,
     out: PathBuf,
     cfg: CodesConfig,
@@ -112,40 +114,34 @@ pub struct CodesJob<'a> {
 }
 
 impl<'a> CodesJob<'a> {
-    /// `model_dir` is the checkpoint `fact` was loaded from (hashed for provenance).
+    /// `model_dir` is the folder `model` was loaded from (hashed for provenance).
     pub fn new(
-        fact: &'a Fact,
+        model: &'a CodeModel,
         model_dir: &Path,
         chunks: &'a ChunkDataset,
         out: &Path,
         cfg: CodesConfig,
     ) -> Result<Self, TokenizeError> {
         cfg.validate()?;
-        let fc = fact.config();
-        if fc.bottleneck == crate::Bottleneck::None {
-            return Err(data_err(
-                model_dir,
-                "this model has no quantizer (`bottleneck = \"none\"`, a diagnostic): it makes no codes",
-            ));
-        }
-        if fc.horizon != chunks.horizon() || fc.slots != chunks.slots() {
+        let (horizon, slots) = model.shape();
+        if horizon != chunks.horizon() || slots != chunks.slots() {
             return Err(data_err(
                 chunks.dir(),
                 format!(
                     "chunks are H={} S={} but the tokenizer was trained for H={} S={}",
                     chunks.horizon(),
                     chunks.slots(),
-                    fc.horizon,
-                    fc.slots
+                    horizon,
+                    slots
                 ),
             ));
         }
-        if fc.code_bits > 16 {
+        if model.code_bits() > 16 {
             return Err(TokenizeError::ConfigField {
                 field: "model.code_bits".into(),
                 reason: format!(
                     "{} bits do not fit the u16 codes column of action_codes",
-                    fc.code_bits
+                    model.code_bits()
                 ),
             });
         }
@@ -160,12 +156,10 @@ impl<'a> CodesJob<'a> {
                 "chunks/manifest.json",
             )?,
             file_input(&stats_path, "chunks/stats.json")?,
-            file_input(&model_dir.join("config.json"), "model/config.json")?,
-            file_input(
-                &model_dir.join("model.safetensors"),
-                "model/model.safetensors",
-            )?,
         ];
+        for (path, name) in model.files(model_dir) {
+            inputs.push(file_input(&path, &name)?);
+        }
         // The statistics the tokenizer was trained with (train-tokenizer
         // copies them beside the model). Codes of chunks normalized with other
         // statistics are still written, but they encode shifted inputs.
@@ -190,10 +184,10 @@ impl<'a> CodesJob<'a> {
         };
         inputs.sort_by(|a, b| a.path.cmp(&b.path));
         Ok(CodesJob {
-            fact,
+            model,
             chunks,
             out: out.to_path_buf(),
-            schema: code_schema(fc.code_len),
+            schema: code_schema(model.code_len()),
             cfg,
             inputs,
             stats_bytes,
@@ -207,13 +201,13 @@ impl<'a> CodesJob<'a> {
         first_row: u64,
     ) -> Result<RecordBatch, TokenizeError> {
         let (h, s) = (self.chunks.horizon(), self.chunks.slots());
-        let l = self.fact.config().code_len;
+        let l = self.model.code_len();
         let n = block.num_rows();
         let cols = ChunkColumns::new(block, h, s)
             .map_err(|e| records::RecordError::column(self.chunks.dir(), e))?;
         let mask: Vec<bool> = (0..n * s).map(|i| cols.action_mask.value(i)).collect();
         let valid: Vec<bool> = (0..n * h).map(|i| cols.action_valid.value(i)).collect();
-        let codes = self.fact.encode(&ChunkBatch {
+        let codes = self.model.encode(&ChunkBatch {
             actions: cols.actions,
             slot_mask: &mask,
             valid: &valid,
@@ -322,8 +316,8 @@ impl Job for CodesJob<'_> {
     }
     fn config(&self) -> Value {
         json!({
-            "tokenizer": self.fact.id(),
-            "model": self.fact.config(),
+            "tokenizer": self.model.id(),
+            "model": self.model.config_json(),
             "chunks_manifest_xxh3": self.chunks.manifest_xxh3(),
             "rows_per_unit": self.cfg.rows_per_unit,
             "batch": self.cfg.batch,
@@ -358,17 +352,17 @@ impl Job for CodesJob<'_> {
             shards::schema_fingerprint(&self.schema),
             done,
         )?;
-        let fc = self.fact.config();
+        let (horizon, slots) = self.model.shape();
         CodeAttrs {
-            tokenizer: self.fact.id(),
-            tokenizer_config: json!(fc),
-            code_len: fc.code_len,
-            code_bits: fc.code_bits,
-            vocab: fc.vocab_size() as u64,
-            horizon: fc.horizon,
-            slots: fc.slots,
+            tokenizer: self.model.id(),
+            tokenizer_config: self.model.config_json(),
+            code_len: self.model.code_len(),
+            code_bits: self.model.code_bits(),
+            vocab: self.model.vocab(),
+            horizon,
+            slots,
             slot_table: Some(
-                SlotTable::from_len(fc.slots)
+                SlotTable::from_len(slots)
                     .unwrap_or(SlotTable::V1)
                     .tag()
                     .to_string(),
@@ -397,7 +391,8 @@ impl Job for CodesJob<'_> {
     }
 }
 
-/// Encodes the chunk dataset `chunk_dir` with the checkpoint in `model_dir`
+/// Encodes the chunk dataset `chunk_dir` with the model in `model_dir` (a
+/// FACT/VQ checkpoint or a PCA+PQ folder)
 /// into the `action_codes` dataset `out` (job state in `out/_jobs/tokenize`).
 pub fn tokenize_codes(
     model_dir: &Path,
@@ -407,15 +402,7 @@ pub fn tokenize_codes(
     exec: &dyn Executor,
     opts: &RunOptions,
 ) -> Result<JobReport, TokenizeError> {
-    if !model_dir.join("config.json").exists()
-        && model_dir.join(crate::train_stage::CHECKPOINTS_DIR).is_dir()
-    {
-        return Err(data_err(
-            model_dir,
-            "no final model here (is training still running?); pass one of its checkpoints/step-* directories to use an intermediate checkpoint",
-        ));
-    }
-    let fact = Fact::load(model_dir)?;
+    let model = CodeModel::open(model_dir)?;
     let chunks = ChunkDataset::open(chunk_dir)?;
     let same = |a: &Path, b: &Path| match (a.canonicalize(), b.canonicalize()) {
         (Ok(x), Ok(y)) => x == y,
@@ -431,7 +418,7 @@ pub fn tokenize_codes(
         path: out.to_path_buf(),
         source: e,
     })?;
-    let job = CodesJob::new(&fact, model_dir, &chunks, out, cfg)?;
+    let job = CodesJob::new(&model, model_dir, &chunks, out, cfg)?;
     let dir = out.join(records::JOBS_DIR).join(CODES_JOB_DIR);
     Ok(jobs::run(&job, &dir, exec, opts)?)
 }

@@ -29,8 +29,9 @@ use shards::WrittenShard;
 use shards::{InputFile, OpenOptions, RecordKind, ShardDataset, ShardLimits};
 
 use crate::chunk_data::data_err;
+use crate::code_model::CodeModel;
 use crate::row_units;
-use crate::{denormalize_chunks, ActionTokenizer, DecodeNoise, DecodeOptions, Fact, TokenizeError};
+use crate::{denormalize_chunks, DecodeNoise, DecodeOptions, Fact, TokenizeError};
 
 /// Job folder of the decode job inside the output dataset.
 pub const DECODE_JOB_DIR: &str = "decode";
@@ -101,11 +102,12 @@ impl DecodeJobConfig {
 
 /// The `tokenize.decode` job.
 pub struct DecodeJob<'a> {
-    fact: &'a Fact,
+    model: &'a CodeModel,
     codes: ShardDataset,
     out: PathBuf,
     cfg: DecodeJobConfig,
-    opts: DecodeOptions,
+    /// FACT's decode settings (None: PCA+PQ, which decodes deterministically).
+    opts: Option<DecodeOptions>,
     stats: records::StatsFile,
     stats_bytes: Vec<u8>,
     schema: SchemaRef,
@@ -123,7 +125,7 @@ fn file_input(path: &Path, name: &str) -> Result<InputFile, TokenizeError> {
 
 impl<'a> DecodeJob<'a> {
     pub fn new(
-        fact: &'a Fact,
+        model: &'a CodeModel,
         model_dir: &Path,
         codes_dir: &Path,
         out: &Path,
@@ -142,13 +144,13 @@ impl<'a> DecodeJob<'a> {
             .attrs
             .get("tokenizer")
             .and_then(Value::as_str);
-        if made_by != Some(fact.id().as_str()) {
+        if made_by != Some(model.id().as_str()) {
             return Err(data_err(
                 codes_dir,
                 format!(
                     "the codes were made by tokenizer {}, not by this model ({}); decode them with the model that made them",
                     made_by.unwrap_or("(unknown)"),
-                    fact.id()
+                    model.id()
                 ),
             ));
         }
@@ -164,32 +166,34 @@ impl<'a> DecodeJob<'a> {
                 "codes/manifest.json",
             )?,
             file_input(&stats_path, "codes/stats.json")?,
-            file_input(&model_dir.join("config.json"), "model/config.json")?,
-            file_input(
-                &model_dir.join("model.safetensors"),
-                "model/model.safetensors",
-            )?,
         ];
+        for (path, name) in model.files(model_dir) {
+            inputs.push(file_input(&path, &name)?);
+        }
         inputs.sort_by(|a, b| a.path.cmp(&b.path));
-        let fc = fact.config();
+        let (horizon, slots) = model.shape();
         Ok(DecodeJob {
-            opts: cfg.options(fact),
-            fact,
+            opts: match model {
+                CodeModel::Fact(f) => Some(cfg.options(f)),
+                CodeModel::Pq(_) => None,
+            },
+            model,
             codes,
             out: out.to_path_buf(),
             cfg,
             stats,
             stats_bytes,
-            schema: decoded_schema(fc.horizon, fc.slots),
+            schema: decoded_schema(horizon, slots),
             inputs,
         })
     }
 
     fn decode_block(&self, start: u64, end: u64) -> Result<RecordBatch, TokenizeError> {
         let rows = read_code_rows(&self.codes, start, end)?;
-        let fc = self.fact.config();
-        let (h, s) = (fc.horizon, fc.slots);
-        let norm = self.fact.decode_at(&rows.codes, &self.opts, start)?;
+        let (h, s) = self.model.shape();
+        let norm = self
+            .model
+            .decode_at(&rows.codes, self.opts.as_ref(), start)?;
         let raw = denormalize_chunks(&norm, h, s, &rows.embodiment, &self.stats)?;
         let mut mask = Vec::with_capacity(rows.codes.len() * s);
         for e in &rows.embodiment {
@@ -278,15 +282,19 @@ impl<'a> DecodeJob<'a> {
         Ok(writer.finish()?)
     }
 
+    /// FACT's decode settings; null for PCA+PQ (no settings to record).
     fn decode_attr(&self) -> Value {
+        let Some(o) = &self.opts else {
+            return Value::Null;
+        };
         json!({
-            "steps": self.opts.steps,
-            "noise": match self.opts.noise {
+            "steps": o.steps,
+            "noise": match o.noise {
                 DecodeNoise::Mean => json!("mean"),
                 DecodeNoise::Seeded(s) => json!({"seed": s}),
             },
-            "solver": self.opts.solver,
-            "grid_shift": self.opts.grid_shift,
+            "solver": o.solver,
+            "grid_shift": o.grid_shift,
         })
     }
 }
@@ -297,7 +305,7 @@ impl Job for DecodeJob<'_> {
     }
     fn config(&self) -> Value {
         json!({
-            "tokenizer": self.fact.id(),
+            "tokenizer": self.model.id(),
             "codes_manifest_xxh3": shards::xxh3_hex(
                 &serde_json::to_vec(self.codes.manifest()).unwrap_or_default()
             ),
@@ -335,14 +343,14 @@ impl Job for DecodeJob<'_> {
             shards::schema_fingerprint(&self.schema),
             done,
         )?;
-        let fc = self.fact.config();
+        let (horizon, slots) = self.model.shape();
         let codes_attrs = &self.codes.manifest().attrs;
         let mut attr = |k: &str, v: Value| {
             m.attrs.insert(k.to_string(), v);
         };
-        attr("tokenizer", json!(self.fact.id()));
-        attr("horizon", json!(fc.horizon));
-        attr("slots", json!(fc.slots));
+        attr("tokenizer", json!(self.model.id()));
+        attr("horizon", json!(horizon));
+        attr("slots", json!(slots));
         attr(
             "slot_table",
             codes_attrs
@@ -388,12 +396,18 @@ pub fn decode_codes(
     exec: &dyn Executor,
     opts: &RunOptions,
 ) -> Result<JobReport, TokenizeError> {
-    let fact = Fact::load(model_dir)?;
+    let model = CodeModel::open(model_dir)?;
+    if matches!(model, CodeModel::Pq(_)) && (cfg.steps.is_some() || cfg.mean.is_some()) {
+        return Err(TokenizeError::ConfigField {
+            field: "steps".into(),
+            reason: "solver steps and decode noise apply to FACT models; a PCA+PQ code decodes to one chunk".into(),
+        });
+    }
     std::fs::create_dir_all(out).map_err(|source| TokenizeError::Io {
         path: out.to_path_buf(),
         source,
     })?;
-    let job = DecodeJob::new(&fact, model_dir, codes_dir, out, cfg)?;
+    let job = DecodeJob::new(&model, model_dir, codes_dir, out, cfg)?;
     let dir = out.join(records::JOBS_DIR).join(DECODE_JOB_DIR);
     Ok(jobs::run(&job, &dir, exec, opts)?)
 }

@@ -15,7 +15,7 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 use serde_json::Value;
 
-use crate::baselines::{Binning, Fast};
+use crate::baselines::{Binning, Fast, Pq};
 use crate::chunk_data::{strided_subset, ChunkDataset, OwnedChunks};
 use crate::report::{score, Family, Scored, Units, VariantResult, VariantTiming};
 use crate::{ActionTokenizer, DecodeOptions, Fact, ModelKind, TokenizeError, VqMse};
@@ -27,6 +27,7 @@ pub enum Model {
     /// Boxed: a fitted FAST tokenizer is several times larger than the others.
     Fast(Box<Fast>),
     Binning(Binning),
+    Pq(Pq),
 }
 
 impl Model {
@@ -37,6 +38,7 @@ impl Model {
             Model::Fast(f) if f.config().is_fast_plus() => Family::FastPlus,
             Model::Fast(_) => Family::Fast,
             Model::Binning(_) => Family::Binning,
+            Model::Pq(_) => Family::Pq,
         }
     }
 
@@ -46,6 +48,7 @@ impl Model {
             Model::VqMse(m) => m,
             Model::Fast(m) => m.as_ref(),
             Model::Binning(m) => m,
+            Model::Pq(m) => m,
         }
     }
 
@@ -56,6 +59,7 @@ impl Model {
             Model::VqMse(m) => Box::new(m),
             Model::Fast(m) => m,
             Model::Binning(m) => Box::new(m),
+            Model::Pq(m) => Box::new(m),
         }
     }
 
@@ -65,12 +69,14 @@ impl Model {
             Model::VqMse(m) => m,
             Model::Fast(m) => m.as_ref(),
             Model::Binning(m) => m,
+            Model::Pq(m) => m,
         }
     }
 }
 
 /// Opens a model folder by the files it holds: `config.json` (a FACT or
-/// VQ checkpoint), `fast.json` (FAST / FAST+) or `binning.json`.
+/// VQ checkpoint), `fast.json` (FAST / FAST+), `binning.json` or `pq.json`
+/// (PCA+PQ).
 pub fn open_model(dir: &Path) -> Result<Model, TokenizeError> {
     if dir.join("config.json").is_file() {
         let fact = Fact::load(dir)?;
@@ -91,11 +97,12 @@ pub fn open_model(dir: &Path) -> Result<Model, TokenizeError> {
     if dir.join(crate::baselines::binning::FILE).is_file() {
         return Ok(Model::Binning(Binning::load(dir)?));
     }
+    if dir.join(crate::baselines::pq::META_FILE).is_file() {
+        return Ok(Model::Pq(Pq::load(dir)?));
+    }
     Err(TokenizeError::BadCheckpoint {
         path: dir.to_path_buf(),
-        reason:
-            "not a tokenizer folder: no config.json (FACT/VQ), fast.json (FAST) or binning.json"
-                .into(),
+        reason: "not a tokenizer folder: no config.json (FACT/VQ), fast.json (FAST), binning.json or pq.json (PCA+PQ)".into(),
     })
 }
 

@@ -89,11 +89,13 @@
 pub mod baselines;
 mod checkpoint;
 pub mod chunk_data;
+pub mod code_model;
 pub mod codes;
 mod config;
 pub mod decode_job;
 pub mod evaluate;
 mod fact;
+pub mod fit;
 pub mod kernels;
 mod model;
 pub mod quant;
@@ -122,6 +124,7 @@ pub use vq_mse::VqMse;
 pub use chunk_data::{BatchSampler, ChunkDataset, ChunkSet, OwnedChunks, Split};
 pub use codes::{tokenize_codes, CodesConfig, CodesJob};
 pub use decode_job::{decode_codes, DecodeJobConfig};
+pub use fit::{fit_tokenizer, FitConfig, FitOutcome};
 pub use robot_units::{decode_raw, decode_raw_default, denormalize_chunks};
 pub use train_stage::{
     train_tokenizer, TrainOutcome, TrainReport, TrainRunConfig, TrainRunOptions, ValMetrics,
@@ -191,7 +194,8 @@ pub fn device_by_name(name: &str) -> Result<Device, TokenizeError> {
     })
 }
 
-/// Every action tokenizer (FACT, the VQ-MSE ablation, FAST and binning) implements this.
+/// Every action tokenizer (FACT, the VQ-MSE ablation, FAST, binning and
+/// PCA+PQ) implements this.
 pub trait ActionTokenizer {
     /// Stable identifier including a checksum of weights/config, e.g. `"fact-L8-D12-<xxh3hex>"`.
     fn id(&self) -> String;

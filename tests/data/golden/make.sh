@@ -55,7 +55,7 @@ case "$kind" in
     name="action_chunks_v$v${2:+_stats_v$2}"
     dst="$here/$name"
     frozen "$name"
-    cargo run -q -- ingest --config "$here/golden.toml" --out "$dst" --no-progress
+    cargo run --release --locked -q -- ingest --config "$here/golden.toml" --out "$dst" --no-progress
     want "$name" "shard format v" "$(field "$dst/manifest.json" version)" "$v"
     if [ -n "${2:-}" ]; then
       want "$name" "stats v" "$(field "$dst/stats.json" version)" "$2"
@@ -72,8 +72,8 @@ v="${2:?usage: make.sh KIND VERSION}"
 # tree's debug build.
 bin="${PIPELINE_BIN:-}"
 if [ -z "$bin" ]; then
-  cargo build -q --bin pipeline
-  bin="$CARGO_TARGET_DIR/debug/pipeline"
+  cargo build --release --locked -q --bin pipeline
+  bin="$CARGO_TARGET_DIR/release/pipeline"
 fi
 cd "$here"
 export RUST_LOG=warn
@@ -137,7 +137,7 @@ case "$kind" in
   fast)
     name="fast_tokenizer_v$v"
     frozen "$name"
-    (cd "$here/../../.." && cargo run -q -p tokenize --example golden_fast -- \
+    (cd "$here/../../.." && cargo run --release --locked -q -p tokenize --example golden_fast -- \
       "$here/action_chunks_v1_stats_v2" "$here/$name")
     want "$name" "fast-tokenizer version " "$(field "$name/fast.json" version)" "$v"
     expect fast "$name"

@@ -8,6 +8,8 @@
 //!   is the FAST+ recipe (scale 10, vocab 2048).
 //! * [`Binning`]: per-dimension uniform binning (RT-2 / OpenVLA), one token
 //!   per timestep and action dimension.
+//! * [`Pq`]: the classical transform code, PCA then product quantization,
+//!   in FACT's own shape (L tokens from K-entry codebooks).
 //!
 //! # Active slots
 //!
@@ -35,15 +37,19 @@
 //!
 //! `save` writes a directory (see `FORMAT.md`, "Baseline tokenizers"):
 //! `fast.json` + `tokenizer.json` (the Hugging Face `tokenizers` format,
-//! loadable by the Python library), or `binning.json`. The bytes depend only
+//! loadable by the Python library), `binning.json`, or `pq.json` +
+//! `pq.safetensors`. The bytes depend only
 //! on the fit data and config, never on the thread count, and `load`
 //! verifies the checksum that ties the files together.
 
 pub(crate) mod binning;
+mod eigen;
 pub(crate) mod fast;
+pub(crate) mod pq;
 
 pub use binning::Binning;
 pub use fast::{Fast, FastConfig, FastDecode};
+pub use pq::{Deal, Pq, PqConfig};
 
 use std::path::Path;
 

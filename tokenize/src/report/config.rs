@@ -5,6 +5,7 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
+use crate::baselines::PqConfig;
 use crate::{FactConfig, ModelKind, TokenizeError, TrainConfig};
 
 fn cfg_err(field: impl Into<String>, reason: impl Into<String>) -> TokenizeError {
@@ -139,6 +140,27 @@ impl Default for BinningFamily {
 }
 
 /// The `pipeline report recon` config file (TOML).
+/// The classical code (PCA+PQ), one variant per code length; the rest of
+/// the PQ config (axes, dealing, seed) is its default.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PqFamily {
+    pub code_lens: Vec<usize>,
+    pub codebook: usize,
+    pub iterations: usize,
+}
+
+impl Default for PqFamily {
+    fn default() -> Self {
+        let d = PqConfig::default();
+        PqFamily {
+            code_lens: Vec::new(),
+            codebook: d.codebook,
+            iterations: d.iterations,
+        }
+    }
+}
+
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ReportConfig {
@@ -183,6 +205,12 @@ pub struct ReportConfig {
     pub fast: FastFamily,
     #[serde(default)]
     pub binning: BinningFamily,
+    #[serde(default, skip_serializing_if = "is_default_pq")]
+    pub pq: PqFamily,
+}
+
+fn is_default_pq(p: &PqFamily) -> bool {
+    *p == PqFamily::default()
 }
 
 impl Default for ReportConfig {
@@ -202,6 +230,7 @@ impl Default for ReportConfig {
             vq: NeuralFamily::default(),
             fast: FastFamily::default(),
             binning: BinningFamily::default(),
+            pq: PqFamily::default(),
         }
     }
 }
@@ -216,6 +245,8 @@ pub enum Family {
     Fast,
     FastPlus,
     Binning,
+    /// PCA + product quantization (the classical code).
+    Pq,
 }
 
 impl Family {
@@ -227,6 +258,7 @@ impl Family {
             Family::Fast => "FAST",
             Family::FastPlus => "FAST+",
             Family::Binning => "Binning",
+            Family::Pq => "PCA+PQ",
         }
     }
 }
@@ -254,6 +286,11 @@ pub enum VariantSpec {
         name: String,
         bins: usize,
     },
+    /// PCA+PQ, fitted on the fit chunks like FAST and binning.
+    Pq {
+        name: String,
+        config: PqConfig,
+    },
     /// A model folder scored as it is.
     Pretrained {
         name: String,
@@ -268,6 +305,7 @@ impl VariantSpec {
             VariantSpec::Neural { name, .. }
             | VariantSpec::Fast { name, .. }
             | VariantSpec::Binning { name, .. }
+            | VariantSpec::Pq { name, .. }
             | VariantSpec::Pretrained { name, .. } => name,
         }
     }
@@ -278,6 +316,7 @@ impl VariantSpec {
             | VariantSpec::Fast { family, .. }
             | VariantSpec::Pretrained { family, .. } => *family,
             VariantSpec::Binning { .. } => Family::Binning,
+            VariantSpec::Pq { .. } => Family::Pq,
         }
     }
 
@@ -305,6 +344,7 @@ impl VariantSpec {
                 "min_frequency": min_frequency,
             }),
             VariantSpec::Binning { bins, .. } => serde_json::json!({ "bins": bins }),
+            VariantSpec::Pq { config, .. } => serde_json::json!(config),
             VariantSpec::Pretrained { dir, .. } => serde_json::json!({
                 "pretrained": dir.file_name().map(|n| n.to_string_lossy().into_owned()),
             }),
@@ -451,6 +491,32 @@ impl ReportConfig {
                 return Err(cfg_err("binning.bins", format!("{b} is listed twice")));
             }
         }
+        let mut seen = std::collections::BTreeSet::new();
+        for &l in &self.pq.code_lens {
+            let c = PqConfig {
+                tokens: l,
+                codebook: self.pq.codebook,
+                iterations: self.pq.iterations,
+                ..PqConfig::default()
+            };
+            c.validate().map_err(|e| match e {
+                TokenizeError::Config { field, reason } => cfg_err(
+                    format!(
+                        "pq.{}",
+                        if field == "tokens" {
+                            "code_lens"
+                        } else {
+                            field
+                        }
+                    ),
+                    reason,
+                ),
+                other => other,
+            })?;
+            if !seen.insert(l) {
+                return Err(cfg_err("pq.code_lens", format!("{l} is listed twice")));
+            }
+        }
         Ok(())
     }
 
@@ -523,6 +589,17 @@ impl ReportConfig {
             out.push(VariantSpec::Binning {
                 name: format!("binning-{b}"),
                 bins: b,
+            });
+        }
+        for &l in &self.pq.code_lens {
+            out.push(VariantSpec::Pq {
+                name: format!("pq-L{l}-K{}", self.pq.codebook),
+                config: PqConfig {
+                    tokens: l,
+                    codebook: self.pq.codebook,
+                    iterations: self.pq.iterations,
+                    ..PqConfig::default()
+                },
             });
         }
         for dir in &self.pretrained {
@@ -620,6 +697,9 @@ mod tests {
         assert!(err("[vq.model]\nkind = \"flow\"").contains("`vq.model.kind`"));
         assert!(err("[fast]\nscales = [0.0]").contains("`fast.scales`"));
         assert!(err("[binning]\nbins = [1]").contains("`binning.bins`"));
+        assert!(err("[pq]\ncode_lens = [0]").contains("`pq.code_lens`"));
+        assert!(err("[pq]\ncode_lens = [4]\ncodebook = 1").contains("`pq.codebook`"));
+        assert!(err("[pq]\ncode_lens = [4, 4]").contains("`pq.code_lens`"));
         assert!(err("[fact.train]\ncheckpoint_every = 5").contains("fact.checkpoint_every"));
         assert!(err("[fact.train]\nlr = -1.0").contains("`fact.train.lr`"));
         assert!(err("nonsense = 1").contains("unknown field"));

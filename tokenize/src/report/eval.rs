@@ -42,6 +42,12 @@ pub trait Scored: Send + Sync {
     }
 }
 
+impl Scored for crate::baselines::Pq {
+    fn tokenizer(&self) -> &dyn ActionTokenizer {
+        self
+    }
+}
+
 impl Scored for Fact {
     fn tokenizer(&self) -> &dyn ActionTokenizer {
         self

@@ -49,7 +49,7 @@ pub use eval::{
 };
 pub use train_job::{model_dir, TrainJob, MODELS_DIR, TRAIN_JOB_KIND};
 
-use crate::baselines::{Binning, Fast, FastConfig};
+use crate::baselines::{Binning, Fast, FastConfig, Pq};
 use crate::chunk_data::{strided_subset, ChunkDataset, OwnedChunks};
 use crate::{ActionTokenizer, Fact, ModelKind, TokenizeError, VqMse};
 
@@ -211,6 +211,15 @@ fn build(
             }
         }
         VariantSpec::Binning { bins, .. } => Box::new(Binning::fit(*bins, &fit.batch())?),
+        VariantSpec::Pq { name, config } => match Pq::fit(config, &fit.batch()) {
+            Ok(p) => Box::new(p),
+            Err(TokenizeError::InvalidInput(reason)) => {
+                return Ok(Built::Skipped(format!(
+                    "{name}: cannot be fitted: {reason}"
+                )))
+            }
+            Err(e) => return Err(e),
+        },
         VariantSpec::Pretrained { dir, .. } => crate::evaluate::open_model(dir)?.into_scored(),
     };
     Ok(Built::Tok(tok, t0.elapsed().as_secs_f64()))

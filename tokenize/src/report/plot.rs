@@ -39,6 +39,7 @@ fn color(f: Family) -> RGBColor {
         Family::Fast => RGBColor(44, 160, 44),
         Family::FastPlus => RGBColor(148, 103, 189),
         Family::Binning => RGBColor(127, 127, 127),
+        Family::Pq => RGBColor(255, 127, 14),
     }
 }
 
@@ -97,6 +98,7 @@ where
         Family::Fast,
         Family::FastPlus,
         Family::Binning,
+        Family::Pq,
     ] {
         let mut line: Vec<(f64, f64)> = pts
             .iter()

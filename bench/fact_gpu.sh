@@ -1,8 +1,9 @@
 #!/usr/bin/env bash
-# FACT on one GPU: build with CUDA, train the shipped recipe at L = 4, 8 and
-# 16 for a fixed step count, and score the three models plus FAST on the G1
-# test episodes, in about 8 minutes of an H100. Results land in $OUT (or
-# results/fact-gpu) as the train reports, eval JSONs and the report.
+# FACT on one GPU: build with CUDA, fit the classical code (PCA+PQ, on the
+# host's cores) and train the shipped FACT recipe at L = 4, 8 and 16 for a
+# fixed step count, and score them all on the G1 test episodes, in about 8
+# minutes of an H100. Results land in $OUT (or results/fact-gpu) as the train
+# reports and eval JSONs.
 #
 #   bench/fact_gpu.sh [STEPS]        # default 6000 steps per model
 #
@@ -18,6 +19,11 @@ nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv | tee "$out
 time cargo build --release --locked --features cuda -p pipeline 2>&1 | tail -3
 bin="$CARGO_TARGET_DIR/release/pipeline"
 "$bin" ingest --config configs/demo-g1.toml --no-progress | tail -2
+for l in 4 8 16; do
+  "$bin" fit-tokenizer --data out/demo-g1 --out "out/gpu/pq-g1-L$l" --tokens "$l" | tee -a "$out/fit.txt"
+  "$bin" eval-tokenizer --model "out/gpu/pq-g1-L$l" --data out/demo-g1 --split test \
+    --json "$out/eval-test-pq-L$l.json" | head -4 | tee -a "$out/eval.txt"
+done
 for l in 4 8 16; do
   cfg=configs/fact-g1-L$l.toml
   [ "$l" = 8 ] && cfg=configs/fact-g1.toml

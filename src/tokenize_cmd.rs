@@ -176,7 +176,7 @@ pub fn cmd_tokenize(a: &TokenizeArgs) -> Result<ExitCode> {
 
 #[derive(Args)]
 pub struct FitTokenizerArgs {
-    /// The action_chunks dataset (one embodiment).
+    /// The action_chunks dataset (one embodiment, or several with --union-slots).
     #[arg(long)]
     data: PathBuf,
     /// Output model folder.
@@ -199,6 +199,10 @@ pub struct FitTokenizerArgs {
     iterations: usize,
     #[arg(long, default_value_t = 0)]
     seed: u64,
+    /// One code over the union of every embodiment's slots (a
+    /// multi-embodiment dataset) instead of one embodiment's.
+    #[arg(long)]
+    union_slots: bool,
     /// Episodes held out for validation and test (the FACT checkpoints' split).
     #[arg(long, default_value_t = 0.1)]
     val_fraction: f64,
@@ -222,6 +226,7 @@ pub fn cmd_fit_tokenizer(a: &FitTokenizerArgs) -> Result<ExitCode> {
             deal,
             iterations: a.iterations,
             seed: a.seed,
+            union_slots: a.union_slots,
         },
         val_fraction: a.val_fraction,
         test_fraction: a.test_fraction,

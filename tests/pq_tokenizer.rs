@@ -161,7 +161,8 @@ fn pq_fit_refuses_more_entries_than_chunks() {
 }
 
 /// The shipped PCA+PQ models: their files match SHA256SUMS (sha256sum, not
-/// our hashing), and each one still opens and decodes every code.
+/// our hashing), and each one still opens, encodes G1 chunks (the
+/// multi-embodiment one through its union of slots) and decodes every code.
 #[test]
 fn shipped_pq_models_match_their_checksums() {
     let tmp = tempfile::tempdir().unwrap();
@@ -171,15 +172,20 @@ fn shipped_pq_models_match_their_checksums() {
         &chunks,
         &[],
     ));
-    for l in [4, 8, 16] {
-        let model = repo().join(format!("models/pq-g1-L{l}"));
+    for (name, l) in [
+        ("pq-g1-L4", 4),
+        ("pq-g1-L8", 8),
+        ("pq-g1-L16", 16),
+        ("pq-multi-L16", 16),
+    ] {
+        let model = repo().join("models").join(name);
         let sums = Command::new("sha256sum")
             .args(["--check", "--strict", "SHA256SUMS"])
             .current_dir(&model)
             .output()
             .unwrap();
         ok(&sums);
-        let json = tmp.path().join(format!("eval-{l}.json"));
+        let json = tmp.path().join(format!("eval-{name}.json"));
         ok(&run(&[
             "eval-tokenizer",
             "--model",

@@ -8,6 +8,10 @@
 //! lines. The algorithm is sequential and its arithmetic order fixed, so
 //! the basis it returns does not depend on the thread count.
 
+// A transcription of the published algorithm keeps its index form, so that
+// it can be read against the original line by line.
+#![allow(clippy::needless_range_loop)]
+
 /// Eigenvalues (descending) and unit eigenvectors (`vectors[i]` belongs to
 /// `values[i]`) of the symmetric `n x n` matrix `a` (row-major; only its
 /// values are read, symmetry is assumed). Each vector's sign is fixed so

@@ -28,6 +28,10 @@
 //!   point farthest from its centroid. Assignment runs in parallel per
 //!   point and the centroid sums run in point order, so the bytes are the
 //!   same for any thread count.
+//! * `union_slots`: one code for several embodiments, over the union of
+//!   their slots in the unified table; a chunk's unfilled slots enter as 0
+//!   and decode to whatever the code gives (no statistics un-normalize
+//!   them, and no score reads them).
 //! * Everything is stored in f32 and the fitted tokenizer is assembled
 //!   from the stored values, so a loaded model encodes bit-identically to
 //!   the one that was fitted.
@@ -81,6 +85,15 @@ pub struct PqConfig {
     /// Lloyd iterations after k-means++ (fixed: no tolerance to hit).
     pub iterations: usize,
     pub seed: u64,
+    /// One code over the union of the training chunks' slots (several
+    /// embodiments; a chunk's unfilled slots enter as 0) instead of one
+    /// embodiment's slots.
+    #[serde(skip_serializing_if = "is_false")]
+    pub union_slots: bool,
+}
+
+fn is_false(b: &bool) -> bool {
+    !*b
 }
 
 impl Default for PqConfig {
@@ -92,6 +105,7 @@ impl Default for PqConfig {
             deal: Deal::Balanced,
             iterations: 40,
             seed: 0,
+            union_slots: false,
         }
     }
 }
@@ -239,7 +253,10 @@ impl Pq {
     /// slot mask).
     pub fn fit(config: &PqConfig, train: &ChunkBatch) -> Result<Pq, TokenizeError> {
         config.validate()?;
-        let layout = Layout::from_train(train)?;
+        let layout = match config.union_slots {
+            true => union_layout(train)?,
+            false => Layout::from_train(train)?,
+        };
         if train.n < config.codebook {
             return Err(TokenizeError::InvalidInput(format!(
                 "{} training chunks cannot fill a {}-entry codebook",
@@ -378,6 +395,40 @@ impl Pq {
         (self.layout.horizon, self.layout.slots)
     }
 
+    /// Shapes and finiteness; one embodiment's slot mask, or with
+    /// `union_slots` any mask within the fitted slots.
+    fn check(&self, chunks: &ChunkBatch) -> Result<(), TokenizeError> {
+        if !self.config.union_slots {
+            return self.layout.check(chunks);
+        }
+        chunks.check(self.layout.horizon, self.layout.slots)?;
+        let s = self.layout.slots;
+        for b in 0..chunks.n {
+            let outside = (0..s).find(|&j| {
+                chunks.slot_mask[b * s + j] && self.layout.active_slots.binary_search(&j).is_err()
+            });
+            if let Some(j) = outside {
+                return Err(TokenizeError::InvalidInput(format!(
+                    "chunk {b} fills slot {j}, which no training chunk filled (fitted slots {:?})",
+                    self.layout.active_slots
+                )));
+            }
+            // Padded tail steps are encoded too, so they must be finite.
+            let h = self.layout.horizon;
+            for t in 0..h {
+                for j in (0..s).filter(|&j| chunks.slot_mask[b * s + j]) {
+                    let v = chunks.actions[(b * h + t) * s + j];
+                    if !v.is_finite() {
+                        return Err(TokenizeError::InvalidInput(format!(
+                            "non-finite action {v} at chunk {b}, step {t}, slot {j}"
+                        )));
+                    }
+                }
+            }
+        }
+        Ok(())
+    }
+
     /// Summed training variance over all axes, kept or not.
     pub fn total_variance(&self) -> f64 {
         self.total_variance
@@ -426,13 +477,13 @@ impl ActionTokenizer for Pq {
     }
 
     fn encode(&self, chunks: &ChunkBatch) -> Result<Vec<Vec<u32>>, TokenizeError> {
-        self.layout.check(chunks)?;
+        self.check(chunks)?;
         Ok((0..chunks.n)
             .into_par_iter()
             .map_init(
                 || (Vec::new(), Vec::new(), Vec::new()),
                 |(x, coefs, scratch), b| {
-                    self.layout.gather(chunks, b, x);
+                    gather(&self.layout, chunks, b, x);
                     self.encode_one(x, coefs, scratch)
                 },
             )
@@ -468,12 +519,54 @@ impl ActionTokenizer for Pq {
     }
 }
 
+/// The union of the training chunks' slot masks as the layout.
+fn union_layout(train: &ChunkBatch) -> Result<Layout, TokenizeError> {
+    if train.n == 0 || train.horizon == 0 || train.slots == 0 {
+        return Err(TokenizeError::InvalidInput(format!(
+            "cannot fit a tokenizer on {} chunks of shape [{}, {}]",
+            train.n, train.horizon, train.slots
+        )));
+    }
+    train.check(train.horizon, train.slots)?;
+    let s = train.slots;
+    let active_slots: Vec<usize> = (0..s)
+        .filter(|&j| (0..train.n).any(|b| train.slot_mask[b * s + j]))
+        .collect();
+    if active_slots.is_empty() {
+        return Err(TokenizeError::InvalidInput(
+            "no training chunk fills any slot (slot_mask all false)".into(),
+        ));
+    }
+    Ok(Layout {
+        horizon: train.horizon,
+        slots: s,
+        active_slots,
+    })
+}
+
+/// Chunk `b`'s values on the layout's slots, [H, S_active]; a slot the
+/// chunk does not fill is 0 (its value is never read).
+fn gather(layout: &Layout, chunks: &ChunkBatch, b: usize, out: &mut Vec<f64>) {
+    let (h, s) = (layout.horizon, layout.slots);
+    let mask = &chunks.slot_mask[b * s..(b + 1) * s];
+    out.clear();
+    for t in 0..h {
+        let row = &chunks.actions[(b * h + t) * s..(b * h + t + 1) * s];
+        out.extend(
+            layout
+                .active_slots
+                .iter()
+                .map(|&j| if mask[j] { row[j] as f64 } else { 0.0 }),
+        );
+    }
+}
+
 /// Every chunk's active values, [n, D] row-major.
 fn gather_all(layout: &Layout, train: &ChunkBatch) -> Vec<f64> {
     let mut x = Vec::with_capacity(train.n * layout.values());
     let mut row = Vec::new();
     for b in 0..train.n {
-        layout.gather(train, b, &mut row);
+        gather(layout, train, b, &mut row);
         x.extend_from_slice(&row);
     }
     x
@@ -611,10 +704,14 @@ fn kmeans(points: &[f32], dims: usize, k: usize, iterations: usize, rng: &mut Rn
                 *s += v as f64;
             }
         }
-        for c in 0..k {
-            if counts[c] > 0 {
-                for j in 0..dims {
-                    centroids[c * dims + j] = (sums[c * dims + j] / counts[c] as f64) as f32;
+        for ((cen, sum), &count) in centroids
+            .chunks_exact_mut(dims)
+            .zip(sums.chunks_exact(dims))
+            .zip(&counts)
+        {
+            if count > 0 {
+                for (c, &s) in cen.iter_mut().zip(sum) {
+                    *c = (s / count as f64) as f32;
                 }
             }
         }
@@ -871,6 +968,45 @@ mod tests {
         let loaded = Pq::load(dir.path()).unwrap();
         assert_eq!(loaded.id(), pq.id());
         assert_eq!(loaded.encode(&data.batch()).unwrap(), codes);
+    }
+
+    #[test]
+    fn union_slots_cover_two_embodiments() {
+        // Two embodiments: slots {0, 1, 2} and {2, 3}. One code over the
+        // union {0, 1, 2, 3}; each chunk's unfilled slots enter as 0, and a
+        // full-rank code with one entry per chunk reconstructs its own slots.
+        let mut data = chunks(40, 5);
+        let s = data.slots;
+        for b in 0..data.n {
+            for j in 0..s {
+                data.slot_mask[b * s + j] = if b % 2 == 0 { j < 3 } else { j == 2 || j == 3 };
+            }
+        }
+        let c = PqConfig {
+            union_slots: true,
+            coefficients: 40,
+            ..cfg(4, 40)
+        };
+        assert!(Pq::fit(
+            &PqConfig {
+                union_slots: false,
+                ..c.clone()
+            },
+            &data.batch()
+        )
+        .is_err());
+        let pq = Pq::fit(&c, &data.batch()).unwrap();
+        assert_eq!(pq.active_slots(), &[0, 1, 2, 3]);
+        let recon = pq.decode(&pq.encode(&data.batch()).unwrap(), 0).unwrap();
+        for (i, (&r, &x)) in recon.iter().zip(&data.actions).enumerate() {
+            if data.slot_mask[(i / (s * data.horizon)) * s + i % s] {
+                assert!((r - x).abs() < 1e-4, "value {i}: {x} -> {r}");
+            }
+        }
+        // A slot no training chunk filled is refused by name.
+        data.slot_mask[5] = true;
+        let err = pq.encode(&data.batch()).unwrap_err().to_string();
+        assert!(err.contains("slot 5"), "{err}");
     }
 
     #[test]

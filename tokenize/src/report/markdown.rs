@@ -55,9 +55,10 @@ pub(crate) fn fast_at_tokens(results: &[VariantResult], tokens: f64) -> Option<f
     })
 }
 
-/// A comparison at each FACT code length: VQ at the same L, FAST at the
-/// same mean token count (interpolated on its sweep), and the FAST variant
-/// with the closest mean token count.
+/// A comparison at each FACT code length: VQ at the same L, the best other
+/// fixed-length tokenizer at the same L (the classical PCA+PQ code when it
+/// is in the report), FAST at the same mean token count (interpolated on
+/// its sweep), and the FAST variant with the closest mean token count.
 fn comparisons(report: &Report) -> Vec<String> {
     let mut lines = Vec::new();
     for f in report.results.iter().filter(|r| r.family == Family::Fact) {
@@ -77,6 +78,22 @@ fn comparisons(report: &Report) -> Vec<String> {
                 "; VQ-MSE {} ({:.2}x FACT)",
                 g(v.error.mse_norm_mean),
                 v.error.mse_norm_mean / f.error.mse_norm_mean
+            );
+        }
+        let best = report
+            .results
+            .iter()
+            .filter(|r| !matches!(r.family, Family::Fact | Family::VqMse))
+            .filter(|r| r.code_len == f.code_len)
+            .min_by(|a, b| a.error.mse_norm_mean.total_cmp(&b.error.mse_norm_mean));
+        if let Some(b) = best {
+            let _ = write!(
+                s,
+                "; best other tokenizer at {} tokens: {} {} ({:.2}x FACT)",
+                f.code_len.unwrap_or(0),
+                b.name,
+                g(b.error.mse_norm_mean),
+                b.error.mse_norm_mean / f.error.mse_norm_mean
             );
         }
         match fast_at_tokens(&report.results, f.tokens_per_chunk.mean) {

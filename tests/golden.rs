@@ -876,3 +876,53 @@ fn golden_fast_tokenizer_v1_loads_and_todays_fit_writes_the_same_files() {
     let back = fast.decode(&codes, 0).unwrap();
     assert_eq!(back.len(), all.actions.len());
 }
+
+#[test]
+fn golden_pq_tokenizer_v1_loads_decodes_as_numpy_and_todays_fit_writes_the_same_files() {
+    use tokenize::ActionTokenizer;
+    let name = "pq_tokenizer_v1";
+    let want = expected(name);
+    let meta = &want["pq"];
+    assert_eq!(meta["format"], "pq-tokenizer");
+    assert_eq!(meta["version"], 1);
+    let dir = golden_dir(name);
+    let pq = tokenize::baselines::Pq::load(&dir).unwrap();
+    assert_eq!(serde_json::to_value(pq.config()).unwrap(), meta["config"]);
+    assert_eq!(serde_json::json!(pq.groups()), meta["groups"]);
+    assert_eq!(
+        serde_json::json!(pq.active_slots()),
+        meta["layout"]["active_slots"]
+    );
+    assert_eq!((pq.code_len(), pq.vocab_size()), (Some(4), 16));
+    // The frozen files decode to what numpy computes from them.
+    let codes: Vec<Vec<u32>> = serde_json::from_value(want["codes"].clone()).unwrap();
+    let got = pq.decode(&codes, 0).unwrap();
+    let numpy: Vec<f64> = want["decoded"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .flat_map(|r| r.as_array().unwrap().iter().map(|v| v.as_f64().unwrap()))
+        .collect();
+    assert_eq!(got.len(), numpy.len());
+    for (i, (&g, &n)) in got.iter().zip(&numpy).enumerate() {
+        assert!((g as f64 - n).abs() < 1e-5, "value {i}: {g} vs numpy {n}");
+    }
+    // Today's fit on the same golden chunks writes the same bytes.
+    let set = tokenize::ChunkDataset::open(&golden_dir(NEWEST))
+        .unwrap()
+        .load()
+        .unwrap();
+    let mut all = tokenize::OwnedChunks::default();
+    set.gather(&(0..set.len()).collect::<Vec<_>>(), &mut all);
+    let refit = tokenize::baselines::Pq::fit(pq.config(), &all.batch()).unwrap();
+    let t = tempfile::tempdir().unwrap();
+    refit.save(t.path()).unwrap();
+    for f in ["pq.json", "pq.safetensors"] {
+        assert_eq!(
+            std::fs::read(t.path().join(f)).unwrap(),
+            std::fs::read(dir.join(f)).unwrap(),
+            "{f}"
+        );
+    }
+    assert_eq!(refit.id(), pq.id());
+}

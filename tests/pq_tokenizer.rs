@@ -23,6 +23,22 @@ fn s(p: &Path) -> &str {
     p.to_str().unwrap()
 }
 
+/// `eval-tokenizer --split all` of `model` on `chunks`, its JSON parsed.
+fn eval_all(model: &Path, chunks: &Path, json: &Path) -> Value {
+    ok(&run(&[
+        "eval-tokenizer",
+        "--model",
+        s(model),
+        "--data",
+        s(chunks),
+        "--split",
+        "all",
+        "--json",
+        s(json),
+    ]));
+    serde_json::from_slice(&std::fs::read(json).unwrap()).unwrap()
+}
+
 /// Fits on every episode (val and test fractions 0).
 fn fit(chunks: &Path, out: &Path, threads: &str, codebook: &str) -> std::process::Output {
     let mut c = pipeline();
@@ -48,12 +64,22 @@ fn fit(chunks: &Path, out: &Path, threads: &str, codebook: &str) -> std::process
     c.output().unwrap()
 }
 
+/// The first `episodes` G1 episodes ingested into `TMP/chunks`.
+fn g1_chunks(episodes: usize) -> (tempfile::TempDir, std::path::PathBuf) {
+    let tmp = tempfile::tempdir().unwrap();
+    let chunks = tmp.path().join("chunks");
+    ok(&ingest(
+        &g1_config(tmp.path(), &g1(), episodes, 4096),
+        &chunks,
+        &[],
+    ));
+    (tmp, chunks)
+}
+
 #[test]
 fn pq_fit_matches_numpy_and_is_thread_independent() {
-    let tmp = tempfile::tempdir().unwrap();
+    let (tmp, chunks) = g1_chunks(12);
     let dir = tmp.path();
-    let chunks = dir.join("chunks");
-    ok(&ingest(&g1_config(dir, &g1(), 12, 4096), &chunks, &[]));
     let model = dir.join("pq");
     ok(&fit(&chunks, &model, "1", "64"));
     let other = dir.join("pq-3");
@@ -66,18 +92,7 @@ fn pq_fit_matches_numpy_and_is_thread_independent() {
         );
     }
     let json = dir.join("eval.json");
-    ok(&run(&[
-        "eval-tokenizer",
-        "--model",
-        s(&model),
-        "--data",
-        s(&chunks),
-        "--split",
-        "all",
-        "--json",
-        s(&json),
-    ]));
-    let ev: Value = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
+    let ev = eval_all(&model, &chunks, &json);
     let r = &ev["result"];
     assert_eq!(r["family"], "pq", "{r}");
     assert_eq!(r["vocab_size"], 64);
@@ -107,28 +122,22 @@ fn pq_fit_matches_numpy_and_is_thread_independent() {
         (&4.into(), &64.into(), &6.into())
     );
     assert_eq!(a["tokenizer"], r["tokenizer"]);
+    let decode = |out: &Path, extra: &str| {
+        let args = [
+            "decode",
+            "--model",
+            s(&model),
+            "--codes",
+            s(&codes),
+            "--out",
+            s(out),
+        ];
+        let extra: Vec<&str> = extra.split_whitespace().collect();
+        run(&[&args[..], &extra[..]].concat())
+    };
     let decoded = dir.join("decoded");
-    ok(&run(&[
-        "decode",
-        "--model",
-        s(&model),
-        "--codes",
-        s(&codes),
-        "--out",
-        s(&decoded),
-        "--no-progress",
-    ]));
-    let o = run(&[
-        "decode",
-        "--model",
-        s(&model),
-        "--codes",
-        s(&codes),
-        "--out",
-        s(&dir.join("d2")),
-        "--steps",
-        "4",
-    ]);
+    ok(&decode(&decoded, "--no-progress"));
+    let o = decode(&dir.join("d2"), "--steps 4");
     assert_eq!(o.status.code(), Some(1), "{}", text(&o));
     assert!(
         String::from_utf8_lossy(&o.stderr).contains("apply to FACT"),
@@ -146,10 +155,8 @@ fn pq_fit_matches_numpy_and_is_thread_independent() {
 
 #[test]
 fn pq_fit_refuses_more_entries_than_chunks() {
-    let tmp = tempfile::tempdir().unwrap();
+    let (tmp, chunks) = g1_chunks(1);
     let dir = tmp.path();
-    let chunks = dir.join("chunks");
-    ok(&ingest(&g1_config(dir, &g1(), 1, 4096), &chunks, &[]));
     let o = fit(&chunks, &dir.join("pq"), "1", "60000");
     assert_eq!(o.status.code(), Some(1), "{}", text(&o));
     let err = String::from_utf8_lossy(&o.stderr);
@@ -185,19 +192,11 @@ fn shipped_pq_models_match_their_checksums() {
             .output()
             .unwrap();
         ok(&sums);
-        let json = tmp.path().join(format!("eval-{name}.json"));
-        ok(&run(&[
-            "eval-tokenizer",
-            "--model",
-            s(&model),
-            "--data",
-            s(&chunks),
-            "--split",
-            "all",
-            "--json",
-            s(&json),
-        ]));
-        let ev: Value = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
+        let ev = eval_all(
+            &model,
+            &chunks,
+            &tmp.path().join(format!("eval-{name}.json")),
+        );
         assert_eq!(ev["result"]["code_len"], l);
         assert_eq!(ev["result"]["decode_failures"], 0);
         assert_eq!(ev["result"]["robustness"]["decoded_fraction"], 1.0);

@@ -2,7 +2,8 @@
 its packed sequences (`PackedStream`, from `pipeline pack`), the decoded
 frames observations point at (`ImageStore`, from `pipeline frames`, or
 attached to each observation with `MixedStream(..., images=...)`), and
-(`vla_stream.fact`) the FACT decoder for the policy side.
+the action-code decoders for the policy side: `vla_stream.fact` (FACT and
+VQ checkpoints) and `vla_stream.pq` (the PCA+PQ classical code).
 
 Only pyarrow is needed. `MixedStream` is shaped like a torch
 `IterableDataset` (it has `__iter__` and `__len__`), so a trainer can wrap it

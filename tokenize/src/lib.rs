@@ -36,9 +36,10 @@
 //! ~3x slower than single-threaded. Binaries that train on such machines
 //! should set `RAYON_NUM_THREADS=1` (which also sizes candle's pool) before
 //! any candle call; the library does not touch the process environment.
-//! The fused kernels are plain Rust compiled with this crate's profile, so
-//! dev/test builds benefit from `[profile.dev.package.tokenize] opt-level = 3`
-//! in the workspace manifest. The `pipeline` CLI sets `RAYON_NUM_THREADS=1`
+//! The fused kernels are plain Rust compiled with this crate's profile: the
+//! scripts and the suite use the release profile, and a plain `cargo build`
+//! gets `[profile.dev.package.tokenize] opt-level = 3` from the workspace
+//! manifest. The `pipeline` CLI sets `RAYON_NUM_THREADS=1`
 //! for `tokenize` (units run in parallel instead) and, unless it is already
 //! set or `--threads` is given, for `train-tokenizer`.
 //!

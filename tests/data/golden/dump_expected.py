@@ -3,7 +3,7 @@ and json only (never the pipeline's own readers).
 
     dump_expected.py DIR          an action_chunks dataset (make.sh SHARDS [STATS])
     dump_expected.py KIND DIR     KIND = codes, decoded, vqa, mixed, cursor,
-                                  checkpoint, fast or images (make.sh KIND VERSION)
+                                  checkpoint, fast, images or pq (make.sh KIND VERSION)
 """
 import json
 import math
@@ -173,9 +173,26 @@ def fast(d):
     }
 
 
+def pq_tokenizer(d):
+    """pq.json, the tensor shapes, and the numpy decode (python/vla_stream/pq.py,
+    float64) of two fixed code sequences: the values today's Rust decoder must
+    give for the frozen files."""
+    sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "..", "..", "python"))
+    from vla_stream.pq import PqTokenizer
+
+    tok = PqTokenizer.load(d)
+    codes = [[0, 1, 2, 3], [15, 14, 13, 12]]
+    return {
+        "pq": json.load(open(f"{d}/pq.json")),
+        "shapes": {"mean": list(tok.mean.shape), "basis": list(tok.basis.shape)},
+        "codes": codes,
+        "decoded": tok.decode(codes).reshape(len(codes), -1).tolist(),
+    }
+
+
 if len(sys.argv) == 2:
     print(json.dumps(chunks(sys.argv[1]), indent=1))
 else:
     kinds = {"codes": codes, "decoded": decoded, "vqa": vqa, "mixed": mixed,
-             "cursor": cursor, "checkpoint": checkpoint, "fast": fast, "images": images}
+             "cursor": cursor, "checkpoint": checkpoint, "fast": fast, "images": images, "pq": pq_tokenizer}
     print(json.dumps(kinds[sys.argv[1]](sys.argv[2]), indent=1))

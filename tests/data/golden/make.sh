@@ -15,6 +15,7 @@
 #     checkpoint 1   fact_checkpoint_v1     config.json of models/fact-multi-L16 (fact-checkpoint v1)
 #     fast 1         fast_tokenizer_v1      FAST (defaults) fitted on action_chunks_v1_stats_v2
 #     images 1       images_v1              frames of frames_input_v1 (G1 episode 1, golden-g1-frames.toml), max side 160
+#     pq 1           pq_tokenizer_v1        PCA+PQ (4 tokens x 16 entries) fitted on every chunk of action_chunks_v1_stats_v2
 # The pipeline runs inside this folder with relative paths, so the paths it
 # records (attrs.chunks.path, ...) do not name the machine that made them.
 # Each folder's expectation NAME.expected.json is written by dump_expected.py
@@ -69,7 +70,7 @@ esac
 v="${2:?usage: make.sh KIND VERSION}"
 # PIPELINE_BIN names a prebuilt binary (a release build, or an older commit's
 # build when freezing the outputs of the format it wrote); by default this
-# tree's debug build.
+# tree's release build.
 bin="${PIPELINE_BIN:-}"
 if [ -z "$bin" ]; then
   cargo build --release --locked -q --bin pipeline
@@ -141,6 +142,15 @@ case "$kind" in
       "$here/action_chunks_v1_stats_v2" "$here/$name")
     want "$name" "fast-tokenizer version " "$(field "$name/fast.json" version)" "$v"
     expect fast "$name"
+    ;;
+  pq)
+    name="pq_tokenizer_v$v"
+    frozen "$name"
+    "$bin" fit-tokenizer --data action_chunks_v1_stats_v2 --out "$name" --tokens 4 --codebook 16 \
+      --iterations 20 --val-fraction 0 --test-fraction 0
+    rm "$name/run.json" "$name/stats.json"
+    want "$name" "pq-tokenizer version " "$(field "$name/pq.json" version)" "$v"
+    expect pq "$name"
     ;;
   images)
     name="images_v$v"

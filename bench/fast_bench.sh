@@ -13,7 +13,7 @@ work=$(mktemp -d)
 trap 'rm -rf "$work"' EXIT
 chunks="${1:-}"
 if [ -z "$chunks" ]; then
-  cargo build --release -q
+  cargo build --release --locked -q
   cat > "$work/ingest.toml" <<TOML
 [[sources]]
 name = "g1"
@@ -26,6 +26,6 @@ TOML
     --out "$work/chunks" --no-progress
   chunks="$work/chunks"
 fi
-cargo build --release -q -p tokenize --example fast_bench
+cargo build --release --locked -q --workspace --example fast_bench
 "$CARGO_TARGET_DIR/release/examples/fast_bench" "$chunks" "$work" > "$work/rust.json"
 "$PIPELINE_PYTHON" bench/fast_bench.py "$work"

@@ -287,7 +287,7 @@ mod tests {
             "<|im_start|>system\nSys<|im_end|>\n<|im_start|>user\n<|vision_start|><|image_pad|><|vision_end|>\nWhat?<|im_end|>\n<|im_start|>assistant\nYes<|im_end|>\n"
         );
         assert_eq!(&r.text[r.train[0].clone()], "Yes<|im_end|>");
-        let lead = render("", &turns[1..].to_vec(), &[]).unwrap();
+        let lead = render("", &turns[1..], &[]).unwrap();
         assert!(lead.text.starts_with("<|im_start|>assistant"));
         assert!(render("", &turns, &[]).is_err());
         let untagged = vec![("user".to_string(), "Q".to_string())];

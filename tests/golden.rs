@@ -825,6 +825,29 @@ fn golden_fact_checkpoint_v1_config_loads_to_the_same_values() {
     assert_eq!(codes.attrs.tokenizer_config, want["model"]);
 }
 
+/// Every chunk of the newest golden chunk dataset, the fit data of the
+/// golden baseline tokenizers.
+fn newest_chunks() -> tokenize::OwnedChunks {
+    let set = tokenize::ChunkDataset::open(&golden_dir(NEWEST))
+        .unwrap()
+        .load()
+        .unwrap();
+    let mut all = tokenize::OwnedChunks::default();
+    set.gather(&(0..set.len()).collect::<Vec<_>>(), &mut all);
+    all
+}
+
+/// The files `names` of `a` and `b` hold the same bytes.
+fn assert_same_files(a: &std::path::Path, b: &std::path::Path, names: &[&str]) {
+    for f in names {
+        assert_eq!(
+            std::fs::read(a.join(f)).unwrap(),
+            std::fs::read(b.join(f)).unwrap(),
+            "{f}"
+        );
+    }
+}
+
 #[test]
 fn golden_fast_tokenizer_v1_loads_and_todays_fit_writes_the_same_files() {
     use tokenize::ActionTokenizer;
@@ -850,23 +873,11 @@ fn golden_fast_tokenizer_v1_loads_and_todays_fit_writes_the_same_files() {
     );
     assert_eq!(fast.code_len(), None);
     // Today's fit on the same golden chunks writes the same bytes.
-    let set = tokenize::ChunkDataset::open(&golden_dir(NEWEST))
-        .unwrap()
-        .load()
-        .unwrap();
-    let mut all = tokenize::OwnedChunks::default();
-    set.gather(&(0..set.len()).collect::<Vec<_>>(), &mut all);
+    let all = newest_chunks();
     let refit = tokenize::baselines::Fast::fit(fast.config(), &all.batch()).unwrap();
     let t = tempfile::tempdir().unwrap();
-    let out = t.path().join("fast");
-    refit.save(&out).unwrap();
-    for f in ["fast.json", "tokenizer.json"] {
-        assert_eq!(
-            std::fs::read(out.join(f)).unwrap(),
-            std::fs::read(dir.join(f)).unwrap(),
-            "{f}"
-        );
-    }
+    refit.save(t.path()).unwrap();
+    assert_same_files(t.path(), &dir, &["fast.json", "tokenizer.json"]);
     assert_eq!(refit.id(), fast.id());
     // The frozen tokenizer still encodes the chunks it was fitted on, and
     // decodes them back.
@@ -908,21 +919,9 @@ fn golden_pq_tokenizer_v1_loads_decodes_as_numpy_and_todays_fit_writes_the_same_
         assert!((g as f64 - n).abs() < 1e-5, "value {i}: {g} vs numpy {n}");
     }
     // Today's fit on the same golden chunks writes the same bytes.
-    let set = tokenize::ChunkDataset::open(&golden_dir(NEWEST))
-        .unwrap()
-        .load()
-        .unwrap();
-    let mut all = tokenize::OwnedChunks::default();
-    set.gather(&(0..set.len()).collect::<Vec<_>>(), &mut all);
-    let refit = tokenize::baselines::Pq::fit(pq.config(), &all.batch()).unwrap();
+    let refit = tokenize::baselines::Pq::fit(pq.config(), &newest_chunks().batch()).unwrap();
     let t = tempfile::tempdir().unwrap();
     refit.save(t.path()).unwrap();
-    for f in ["pq.json", "pq.safetensors"] {
-        assert_eq!(
-            std::fs::read(t.path().join(f)).unwrap(),
-            std::fs::read(dir.join(f)).unwrap(),
-            "{f}"
-        );
-    }
+    assert_same_files(t.path(), &dir, &["pq.json", "pq.safetensors"]);
     assert_eq!(refit.id(), pq.id());
 }

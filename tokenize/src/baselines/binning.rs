@@ -14,7 +14,7 @@ use std::path::Path;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use super::{read_file, write_file, xxh3_hex, Layout};
+use super::{check_format, read_file, write_file, xxh3_hex, Layout};
 use crate::{ActionTokenizer, ChunkBatch, TokenizeError};
 
 pub(crate) const FILE: &str = "binning.json";
@@ -87,12 +87,7 @@ impl Binning {
         let bytes = read_file(dir, FILE)?;
         let file: BinningFile = serde_json::from_slice(&bytes)
             .map_err(|e| bad(format!("not a binning tokenizer file: {e}")))?;
-        if file.format != FORMAT || file.version != VERSION {
-            return Err(bad(format!(
-                "format {:?} version {}, expected {FORMAT:?} version {VERSION}",
-                file.format, file.version
-            )));
-        }
+        check_format(&path, (&file.format, file.version), (FORMAT, VERSION))?;
         if !(2..=MAX_BINS).contains(&file.bins) {
             return Err(bad(format!("bins {} outside 2..={MAX_BINS}", file.bins)));
         }

@@ -68,7 +68,7 @@ use tokenizers::pre_tokenizers::PreTokenizerWrapper;
 use tokenizers::processors::PostProcessorWrapper;
 use tokenizers::TokenizerImpl;
 
-use super::{read_file, write_file, xxh3_hex, Layout};
+use super::{check_format, read_file, write_file, xxh3_hex, Layout};
 use crate::{ActionTokenizer, ChunkBatch, TokenizeError};
 
 type Bpe = TokenizerImpl<
@@ -363,15 +363,7 @@ impl Fast {
         let meta_bytes = read_file(dir, META_FILE)?;
         let meta: MetaFile = serde_json::from_slice(&meta_bytes)
             .map_err(|e| bad(&meta_path, format!("not a FAST tokenizer file: {e}")))?;
-        if meta.format != FORMAT || meta.version != VERSION {
-            return Err(bad(
-                &meta_path,
-                format!(
-                    "format {:?} version {}, expected {FORMAT:?} version {VERSION}",
-                    meta.format, meta.version
-                ),
-            ));
-        }
+        check_format(&meta_path, (&meta.format, meta.version), (FORMAT, VERSION))?;
         meta.config
             .validate()
             .map_err(|e| bad(&meta_path, e.to_string()))?;

@@ -72,18 +72,7 @@ impl Layout {
     /// The layout of a training batch: its shape and the slot mask all its
     /// chunks share.
     pub fn from_train(train: &ChunkBatch) -> Result<Layout, TokenizeError> {
-        if train.n == 0 {
-            return Err(TokenizeError::InvalidInput(
-                "cannot fit a tokenizer on an empty batch".into(),
-            ));
-        }
-        if train.horizon == 0 || train.slots == 0 {
-            return Err(TokenizeError::InvalidInput(format!(
-                "cannot fit a tokenizer on chunks of shape [{}, {}]",
-                train.horizon, train.slots
-            )));
-        }
-        train.check(train.horizon, train.slots)?;
+        check_fit_shape(train)?;
         let active_slots: Vec<usize> = (0..train.slots).filter(|&j| train.slot_mask[j]).collect();
         if active_slots.is_empty() {
             return Err(TokenizeError::InvalidInput(
@@ -99,6 +88,26 @@ impl Layout {
         Ok(layout)
     }
 
+    /// The layout of a training batch of several embodiments: the union of
+    /// its chunks' slot masks.
+    pub fn union_of(train: &ChunkBatch) -> Result<Layout, TokenizeError> {
+        check_fit_shape(train)?;
+        let s = train.slots;
+        let active_slots: Vec<usize> = (0..s)
+            .filter(|&j| (0..train.n).any(|b| train.slot_mask[b * s + j]))
+            .collect();
+        if active_slots.is_empty() {
+            return Err(TokenizeError::InvalidInput(
+                "no training chunk fills any slot (slot_mask all false)".into(),
+            ));
+        }
+        Ok(Layout {
+            horizon: train.horizon,
+            slots: s,
+            active_slots,
+        })
+    }
+
     pub fn active(&self) -> usize {
         self.active_slots.len()
     }
@@ -109,25 +118,43 @@ impl Layout {
     }
 
     /// Shape, slot mask and finiteness of every active value (padded tail
-    /// steps included, since they are encoded too).
+    /// steps included, since they are encoded too): every chunk must have
+    /// exactly the fitted mask.
     pub fn check(&self, chunks: &ChunkBatch) -> Result<(), TokenizeError> {
+        self.check_masks(chunks, true)
+    }
+
+    /// As [`Layout::check`], for a layout over several embodiments
+    /// ([`Layout::union_of`]): a chunk may fill any subset of the slots, and
+    /// only the slots it fills must be finite.
+    pub fn check_within(&self, chunks: &ChunkBatch) -> Result<(), TokenizeError> {
+        self.check_masks(chunks, false)
+    }
+
+    fn check_masks(&self, chunks: &ChunkBatch, exact: bool) -> Result<(), TokenizeError> {
         chunks.check(self.horizon, self.slots)?;
         let (h, s) = (self.horizon, self.slots);
         for b in 0..chunks.n {
             let mask = &chunks.slot_mask[b * s..(b + 1) * s];
             let mut active = self.active_slots.iter().peekable();
             for (j, &m) in mask.iter().enumerate() {
-                let expected = active.next_if_eq(&&j).is_some();
-                if m != expected {
+                let fitted = active.next_if_eq(&&j).is_some();
+                if exact && m != fitted {
                     return Err(TokenizeError::InvalidInput(format!(
                         "chunk {b}: slot_mask differs from the fitted embodiment at slot {j} \
                          (fitted active slots {:?}); a baseline tokenizer covers one embodiment",
                         self.active_slots
                     )));
                 }
+                if m && !fitted {
+                    return Err(TokenizeError::InvalidInput(format!(
+                        "chunk {b} fills slot {j}, which no training chunk filled (fitted slots {:?})",
+                        self.active_slots
+                    )));
+                }
             }
             for t in 0..h {
-                for &j in &self.active_slots {
+                for &j in self.active_slots.iter().filter(|&&j| mask[j]) {
                     let v = chunks.actions[(b * h + t) * s + j];
                     if !v.is_finite() {
                         return Err(TokenizeError::InvalidInput(format!(
@@ -140,13 +167,19 @@ impl Layout {
         Ok(())
     }
 
-    /// Chunk `b`'s active values as f64, [H, S_active] row-major.
+    /// Chunk `b`'s active values as f64, [H, S_active] row-major; an active
+    /// slot the chunk does not fill (only under [`Layout::union_of`]) is 0.
     pub fn gather(&self, chunks: &ChunkBatch, b: usize, out: &mut Vec<f64>) {
         let (h, s) = (self.horizon, self.slots);
+        let mask = &chunks.slot_mask[b * s..(b + 1) * s];
         out.clear();
         for t in 0..h {
             let row = &chunks.actions[(b * h + t) * s..(b * h + t + 1) * s];
-            out.extend(self.active_slots.iter().map(|&j| row[j] as f64));
+            out.extend(
+                self.active_slots
+                    .iter()
+                    .map(|&j| if mask[j] { row[j] as f64 } else { 0.0 }),
+            );
         }
     }
 
@@ -186,6 +219,42 @@ impl Layout {
         }
         Ok(())
     }
+}
+
+/// A batch a tokenizer can be fitted on: chunks, of a non-empty shape, with
+/// finite values.
+fn check_fit_shape(train: &ChunkBatch) -> Result<(), TokenizeError> {
+    if train.n == 0 {
+        return Err(TokenizeError::InvalidInput(
+            "cannot fit a tokenizer on an empty batch".into(),
+        ));
+    }
+    if train.horizon == 0 || train.slots == 0 {
+        return Err(TokenizeError::InvalidInput(format!(
+            "cannot fit a tokenizer on chunks of shape [{}, {}]",
+            train.horizon, train.slots
+        )));
+    }
+    train.check(train.horizon, train.slots)
+}
+
+/// A saved tokenizer file's `format` and `version` against the ones this
+/// build reads; the error names the file.
+pub(crate) fn check_format(
+    path: &Path,
+    got: (&str, u32),
+    want: (&str, u32),
+) -> Result<(), TokenizeError> {
+    if got == want {
+        return Ok(());
+    }
+    Err(TokenizeError::BadCheckpoint {
+        path: path.to_path_buf(),
+        reason: format!(
+            "format {:?} version {}, expected {:?} version {}",
+            got.0, got.1, want.0, want.1
+        ),
+    })
 }
 
 pub(crate) fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> TokenizeError + '_ {

@@ -52,7 +52,7 @@ use safetensors::{tensor::TensorView, Dtype, SafeTensors};
 use serde::{Deserialize, Serialize};
 
 use super::eigen::symmetric_eigen;
-use super::{read_file, write_file, xxh3_hex, Layout};
+use super::{check_format, read_file, write_file, xxh3_hex, Layout};
 use crate::{ActionTokenizer, ChunkBatch, Rng, TokenizeError};
 
 pub(crate) const META_FILE: &str = "pq.json";
@@ -254,7 +254,7 @@ impl Pq {
     pub fn fit(config: &PqConfig, train: &ChunkBatch) -> Result<Pq, TokenizeError> {
         config.validate()?;
         let layout = match config.union_slots {
-            true => union_layout(train)?,
+            true => Layout::union_of(train)?,
             false => Layout::from_train(train)?,
         };
         if train.n < config.codebook {
@@ -352,12 +352,7 @@ impl Pq {
         };
         let file: PqFile = serde_json::from_slice(&read_file(dir, META_FILE)?)
             .map_err(|e| bad(format!("not a PCA+PQ tokenizer file: {e}")))?;
-        if file.format != FORMAT || file.version != VERSION {
-            return Err(bad(format!(
-                "format {:?} version {}, expected {FORMAT:?} version {VERSION}",
-                file.format, file.version
-            )));
-        }
+        check_format(&path, (&file.format, file.version), (FORMAT, VERSION))?;
         file.config.validate().map_err(|e| bad(e.to_string()))?;
         file.layout.validate(&path)?;
         let tensor_bytes = read_file(dir, TENSOR_FILE)?;
@@ -398,35 +393,10 @@ impl Pq {
     /// Shapes and finiteness; one embodiment's slot mask, or with
     /// `union_slots` any mask within the fitted slots.
     fn check(&self, chunks: &ChunkBatch) -> Result<(), TokenizeError> {
-        if !self.config.union_slots {
-            return self.layout.check(chunks);
+        match self.config.union_slots {
+            true => self.layout.check_within(chunks),
+            false => self.layout.check(chunks),
         }
-        chunks.check(self.layout.horizon, self.layout.slots)?;
-        let s = self.layout.slots;
-        for b in 0..chunks.n {
-            let outside = (0..s).find(|&j| {
-                chunks.slot_mask[b * s + j] && self.layout.active_slots.binary_search(&j).is_err()
-            });
-            if let Some(j) = outside {
-                return Err(TokenizeError::InvalidInput(format!(
-                    "chunk {b} fills slot {j}, which no training chunk filled (fitted slots {:?})",
-                    self.layout.active_slots
-                )));
-            }
-            // Padded tail steps are encoded too, so they must be finite.
-            let h = self.layout.horizon;
-            for t in 0..h {
-                for j in (0..s).filter(|&j| chunks.slot_mask[b * s + j]) {
-                    let v = chunks.actions[(b * h + t) * s + j];
-                    if !v.is_finite() {
-                        return Err(TokenizeError::InvalidInput(format!(
-                            "non-finite action {v} at chunk {b}, step {t}, slot {j}"
-                        )));
-                    }
-                }
-            }
-        }
-        Ok(())
     }
 
     /// Summed training variance over all axes, kept or not.
@@ -483,7 +453,7 @@ impl ActionTokenizer for Pq {
             .map_init(
                 || (Vec::new(), Vec::new(), Vec::new()),
                 |(x, coefs, scratch), b| {
-                    gather(&self.layout, chunks, b, x);
+                    self.layout.gather(chunks, b, x);
                     self.encode_one(x, coefs, scratch)
                 },
             )
@@ -519,54 +489,12 @@ impl ActionTokenizer for Pq {
     }
 }
 
-/// The union of the training chunks' slot masks as the layout.
-fn union_layout(train: &ChunkBatch) -> Result<Layout, TokenizeError> {
-    if train.n == 0 || train.horizon == 0 || train.slots == 0 {
-        return Err(TokenizeError::InvalidInput(format!(
-            "cannot fit a tokenizer on {} chunks of shape [{}, {}]",
-            train.n, train.horizon, train.slots
-        )));
-    }
-    train.check(train.horizon, train.slots)?;
-    let s = train.slots;
-    let active_slots: Vec<usize> = (0..s)
-        .filter(|&j| (0..train.n).any(|b| train.slot_mask[b * s + j]))
-        .collect();
-    if active_slots.is_empty() {
-        return Err(TokenizeError::InvalidInput(
-            "no training chunk fills any slot (slot_mask all false)".into(),
-        ));
-    }
-    Ok(Layout {
-        horizon: train.horizon,
-        slots: s,
-        active_slots,
-    })
-}
-
-/// Chunk `b`'s values on the layout's slots, [H, S_active]; a slot the
-/// chunk does not fill is 0 (its value is never read).
-fn gather(layout: &Layout, chunks: &ChunkBatch, b: usize, out: &mut Vec<f64>) {
-    let (h, s) = (layout.horizon, layout.slots);
-    let mask = &chunks.slot_mask[b * s..(b + 1) * s];
-    out.clear();
-    for t in 0..h {
-        let row = &chunks.actions[(b * h + t) * s..(b * h + t + 1) * s];
-        out.extend(
-            layout
-                .active_slots
-                .iter()
-                .map(|&j| if mask[j] { row[j] as f64 } else { 0.0 }),
-        );
-    }
-}
-
 /// Every chunk's active values, [n, D] row-major.
 fn gather_all(layout: &Layout, train: &ChunkBatch) -> Vec<f64> {
     let mut x = Vec::with_capacity(train.n * layout.values());
     let mut row = Vec::new();
     for b in 0..train.n {
-        gather(layout, train, b, &mut row);
+        layout.gather(train, b, &mut row);
         x.extend_from_slice(&row);
     }
     x

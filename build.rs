@@ -1,6 +1,6 @@
 //! The `pipeline` binary and the integration tests reach libpython through
-//! `ingest`'s pyo3, but link arguments do not cross package boundaries, so
+//! `recordings`'s pyo3, but link arguments do not cross package boundaries, so
 //! the same rpath to the libpython pyo3 links against is set here (see
-//! ingest/build.rs for why it matters).
+//! recordings/build.rs for why it matters).
 
-include!("ingest/rpath.rs");
+include!("recordings/rpath.rs");

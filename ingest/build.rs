@@ -1,8 +1,5 @@
-//! With feature `python`, records the directory of the libpython that pyo3
-//! links against as an rpath, so test and benchmark binaries load that
-//! library and not another Python of the same version on the system
-//! library path (whose standard library and prefix would not match the
-//! project venv's). The interpreter is chosen as pyo3 chooses it:
-//! `PYO3_PYTHON`, else `python3` on `PATH`.
+//! `ingest`'s test binaries reach libpython through `recordings`' pyo3, but
+//! link arguments do not cross package boundaries, so the same rpath is set
+//! here (recordings/build.rs says why it matters).
 
-include!("rpath.rs");
+include!("../recordings/rpath.rs");

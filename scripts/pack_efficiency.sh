@@ -13,7 +13,8 @@ row() {
 import json, sys
 a = json.load(open(sys.argv[1] + "/manifest.json"))["attrs"]
 b = a["batching"]
-step = f"{b['samples_per_step']} samples" if b["mode"] == "samples" else f"<= {b['tokens_per_step']} tokens"
+step = {"samples": lambda: f"{b['samples_per_step']} samples", "tokens": lambda: f"<= {b['tokens_per_step']} tokens",
+        "best_fit": lambda: f"best fit, window {b['lookahead']}"}[b["mode"]]()
 print(f"| {a['stage']} | {a['world_size']} | {step} | {a['max_len']} | {a['samples']} | {a['steps']} | {a['packs']} | {a['tokens']} | {100 * a['padding_fraction']:.2f}% |")
 PY
 }
@@ -36,5 +37,15 @@ for stage in 2 3; do
     "$bin" pack --stage "$stage" --config configs/mix-paper.toml --out "$d" --max-len 4096 \
       --world-size "$world" --tokens-per-step $((world * 4096)) --no-progress > /dev/null
     row "$d"
+  done
+  # Best-fit steps: one max_len sequence per rank from a 64-sample window.
+  for world in 1 8; do
+    for len in 4096 8192; do
+      d="$out/s$stage-w$world-l$len-best"
+      rm -rf "$d"
+      "$bin" pack --stage "$stage" --config configs/mix-paper.toml --out "$d" --max-len "$len" \
+        --world-size "$world" --best-fit 64 --no-progress > /dev/null
+      row "$d"
+    done
   done
 done

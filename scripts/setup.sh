@@ -27,7 +27,7 @@ if ! cargo nextest --version >/dev/null 2>&1; then
   echo "setup: installing cargo-nextest" >&2
   cargo install --locked cargo-nextest
 fi
-if ! "$PIPELINE_PYTHON" -c "import numpy, pyarrow, polars, h5py, rosbags, scipy, tokenizers, datasets, av, imageio_ffmpeg, cv2" >/dev/null 2>&1; then
+if ! "$PIPELINE_PYTHON" -c "import numpy, pyarrow, polars, h5py, rosbags, scipy, tokenizers, datasets, av, imageio_ffmpeg, cv2, transformers, lerobot_doctor" >/dev/null 2>&1; then
   echo "setup: creating Python venv $PIPELINE_VENV" >&2
   rm -rf "$PIPELINE_VENV"
   python3 -m venv "$PIPELINE_VENV"

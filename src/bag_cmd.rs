@@ -7,7 +7,7 @@ use std::process::ExitCode;
 
 use anyhow::{bail, Result};
 use clap::{Subcommand, ValueEnum};
-use ingest::formats::ros::{self, decoder::Decoder};
+use recordings::decoder::Decoder;
 
 #[derive(Subcommand)]
 pub enum BagCmd {
@@ -40,7 +40,7 @@ pub enum Via {
 pub fn run(cmd: &BagCmd) -> Result<ExitCode> {
     match cmd {
         BagCmd::Info { path } => {
-            let bag = ros::open_bag(path)?;
+            let bag = recordings::open_bag(path)?;
             println!("{}: {}", path.display(), bag.format());
             for f in bag.files() {
                 println!("  file {}", f.display());
@@ -77,8 +77,8 @@ pub fn run(cmd: &BagCmd) -> Result<ExitCode> {
             let mut n = 0usize;
             match via {
                 Via::Native => {
-                    let bag = ros::open_bag(path)?;
-                    let conns: Vec<&ros::Connection> = bag
+                    let bag = recordings::open_bag(path)?;
+                    let conns: Vec<&recordings::Connection> = bag
                         .connections()
                         .iter()
                         .filter(|c| topic.is_empty() || topic.contains(&c.topic))
@@ -140,7 +140,7 @@ pub fn run(cmd: &BagCmd) -> Result<ExitCode> {
 
 #[cfg(feature = "python")]
 fn rosbags_decode(path: &std::path::Path) -> Result<Vec<(String, u64, String)>> {
-    Ok(ros::python::rosbags_decode_all(path)?)
+    Ok(recordings::python::rosbags_decode_all(path)?)
 }
 
 #[cfg(not(feature = "python"))]

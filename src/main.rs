@@ -18,6 +18,7 @@ mod query_cmd;
 mod report_cmd;
 mod slurm_cmd;
 mod tokenize_cmd;
+mod validate_cmd;
 mod vqa_cmd;
 
 #[derive(Parser)]
@@ -37,6 +38,10 @@ enum Cmd {
     Ingest(IngestArgs),
     /// Compute per-embodiment normalization statistics only.
     Stats(IngestArgs),
+    /// Check an ingest config's sources without ingesting: unreadable
+    /// episodes, gaps, constant, stuck and clipped dimensions, jumps,
+    /// duplicates, drift, missing videos (exit 1 on errors).
+    Validate(validate_cmd::ValidateArgs),
     /// Convert VQA conversation files (LLaVA, ShareGPT, ERIQ) into vqa shards.
     IngestVqa(vqa_cmd::IngestVqaArgs),
     /// Decode the video frames a vqa or chunk dataset references into an
@@ -419,6 +424,7 @@ fn main() -> ExitCode {
     let res = match &cli.cmd {
         Cmd::Ingest(a) => cmd_ingest(a),
         Cmd::Stats(a) => cmd_stats(a),
+        Cmd::Validate(a) => validate_cmd::cmd_validate(a),
         Cmd::IngestVqa(a) => vqa_cmd::cmd_ingest_vqa(a),
         Cmd::Frames(a) => vqa_cmd::cmd_frames(a),
         Cmd::Jobs {

@@ -47,6 +47,10 @@ pub struct PackArgs {
     /// Token-budget steps of at most N tokens (overrides `[pack] tokens_per_step`).
     #[arg(long)]
     tokens_per_step: Option<u64>,
+    /// Best-fit steps, one max_len sequence per rank, from a window of the
+    /// next N stream samples (overrides `[pack] fit = "best"`, `lookahead`).
+    #[arg(long)]
+    best_fit: Option<u64>,
     #[command(flatten)]
     run: crate::RunArgs,
 }
@@ -261,6 +265,10 @@ pub fn cmd_pack(a: &PackArgs) -> Result<ExitCode> {
         p.max_len = a.max_len.unwrap_or(p.max_len);
         p.world_size = a.world_size.unwrap_or(p.world_size);
         p.tokens_per_step = a.tokens_per_step.or(p.tokens_per_step);
+        if let Some(n) = a.best_fit {
+            p.fit = mixer::FitRule::Best;
+            p.lookahead = n;
+        }
     }
     cfg.validate()?;
     let (exec, opts) = crate::run_options(&a.run)?;

@@ -12,7 +12,7 @@ mod common;
 use std::collections::BTreeMap;
 use std::path::PathBuf;
 
-use ingest::formats::ros::{BagFile, McapBag};
+use recordings::{BagFile, McapBag};
 
 /// The plain files of `fuzz/<kind>/<target>/` (README excepted), sorted.
 fn files(kind: &str, target: &str) -> Vec<PathBuf> {
@@ -153,10 +153,10 @@ fn real_messages_and_their_prefixes_pass_the_message_targets() {
             let bag: Box<dyn BagFile> = if t == "cdr" {
                 Box::new(McapBag::open(&f).unwrap())
             } else {
-                ingest::formats::ros::open_bag(&f).unwrap()
+                recordings::open_bag(&f).unwrap()
             };
             for c in bag.connections() {
-                let name = ingest::formats::ros::msgdef::normalize_type_name(&c.msgtype);
+                let name = recordings::msgdef::normalize_type_name(&c.msgtype);
                 let pick = schemas.iter().position(|(s, _)| *s == name).unwrap() as u8;
                 for m in bag.messages(&[c.id]).unwrap().take(3) {
                     let m = m.unwrap();

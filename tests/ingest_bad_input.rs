@@ -223,3 +223,54 @@ fn config_errors_name_the_field() {
         "{e}"
     );
 }
+
+#[test]
+fn validate_names_every_damaged_episode_and_checks_the_rest() {
+    let t = tempfile::tempdir().unwrap();
+    let root = damaged_copy(t.path(), 6);
+    std::fs::remove_file(episode_path(&root, 1)).unwrap();
+    rewrite(&episode_path(&root, 3), |b| {
+        let (mut v, dim) = action_values(&b);
+        v[10 * dim + 4] = f32::NAN;
+        replace_column(&b, "action", fixed_list(v, dim))
+    });
+    let cfg = g1_config(t.path(), &root, 100, 1);
+    let json = t.path().join("validate.json");
+    let o = run(&[
+        "validate",
+        "--config",
+        cfg.to_str().unwrap(),
+        "--json",
+        json.to_str().unwrap(),
+    ]);
+    assert_eq!(o.status.code(), Some(1), "errors exit 1\n{}", text(&o));
+    let r: serde_json::Value = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
+    assert_eq!(r["sources"][0]["episodes"], 6);
+    assert_eq!(r["sources"][0]["episodes_read"], 4, "{}", r["sources"]);
+    let reads: Vec<&serde_json::Value> = r["findings"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|f| f["check"] == "read")
+        .collect();
+    assert_eq!(reads.len(), 2, "{reads:?}");
+    assert_eq!(reads[0]["episode"], 1);
+    assert!(reads[0]["message"]
+        .as_str()
+        .unwrap()
+        .contains("episode_000001.parquet"));
+    assert_eq!(reads[1]["episode"], 3);
+    assert_eq!(reads[1]["frame"], 10);
+    assert_eq!(reads[1]["message"], "action dimension 4 is NaN");
+    assert!(reads[1]["file"]
+        .as_str()
+        .unwrap()
+        .ends_with("episode_000003.parquet"));
+    // The summary names them too, and nothing was written.
+    let s = String::from_utf8_lossy(&o.stdout);
+    assert!(
+        s.contains("episode 3, frame 10: action dimension 4 is NaN"),
+        "{s}"
+    );
+    assert!(!t.path().join("out").exists());
+}

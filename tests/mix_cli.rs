@@ -638,3 +638,19 @@ fn embodied_vqa_is_deterministic_and_answers_with_the_task_text() {
     ]));
     assert_ne!(col_str(&read_all(&other), "id"), ids);
 }
+
+#[test]
+fn a_resume_at_another_world_size_reads_the_uninterrupted_stream() {
+    // The golden stage-2 stream (8 steps of 8): steps 0..3 on 2 ranks, 3..
+    // on 4, and the reverse, through the Python reader, against every row
+    // of the shards read with pyarrow.
+    let o = std::process::Command::new(python())
+        .arg(repo().join("tests/python/check_world_resume.py"))
+        .arg(repo().join("tests/data/golden/mixed_samples_v1"))
+        .arg("3")
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", text(&o));
+    let s = String::from_utf8_lossy(&o.stdout);
+    assert!(s.contains(r#""2->4": 64, "4->2": 64"#), "{s}");
+}

@@ -146,6 +146,17 @@ fn recon_report_end_to_end() {
         report["config"].get("data").is_none(),
         "paths are not recorded"
     );
+    // The Gaussian rate-distortion reference at every result's bits, as
+    // numpy computes it from the same fitted chunks.
+    let o = Command::new(python())
+        .arg(repo().join("tests/python/check_gaussian_rd.py"))
+        .arg(&data)
+        .arg(out.join("report.json"))
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", text(&o));
+    let points = report["gaussian_rd"]["points"].as_array().unwrap();
+    assert_eq!(points.len(), report["results"].as_array().unwrap().len());
     let d = &report["data"];
     let manifest = std::fs::read(data.join("manifest.json")).unwrap();
     assert_eq!(
@@ -299,7 +310,9 @@ fn recon_report_end_to_end() {
     }
     let md = std::fs::read_to_string(out.join("report.md")).unwrap();
     assert!(
-        md.contains("| FACT (fact-L4) |") && md.contains("model hub"),
+        md.contains("| FACT (fact-L4) |")
+            && md.contains("model hub")
+            && md.contains("a reference, not a floor"),
         "{md}"
     );
     let timings: Value =

@@ -12,10 +12,10 @@ use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
 
 use common::*;
-use ingest::formats::ros::msgdef::{ArrayKind, BaseType, Primitive, Schema};
-use ingest::formats::ros::projection::{Fields, Scratch};
-use ingest::formats::ros::python::{rosbags_decode_all, RosbagsTypestore};
-use ingest::formats::ros::{open_bag, Decoder, DefinitionSource, RosError};
+use recordings::msgdef::{ArrayKind, BaseType, Primitive, Schema};
+use recordings::projection::{Fields, Scratch};
+use recordings::python::{rosbags_decode_all, RosbagsTypestore};
+use recordings::{open_bag, Decoder, DefinitionSource, RosError};
 
 fn bags_root() -> PathBuf {
     repo().join("tests/data/bags")

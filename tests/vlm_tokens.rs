@@ -9,6 +9,7 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 
 use common::*;
+use records::KindAttrs;
 
 const SYSTEM: &str = "You are a helpful assistant.";
 
@@ -351,4 +352,225 @@ fn oversize_samples_source_outputs_and_missing_tables_are_refused_by_name() {
         "{}",
         text(&o)
     );
+}
+
+/// The models' own `preprocessor_config.json` values (Qwen2-VL-7B-Instruct,
+/// Qwen3-VL-2B-Instruct), written out for the Python reference.
+fn preset_values(preset: &str) -> serde_json::Value {
+    match preset {
+        "qwen2-vl" => {
+            serde_json::json!({"patch_size": 14, "merge_size": 2, "min_pixels": 3136, "max_pixels": 12845056})
+        }
+        "qwen3-vl" => {
+            serde_json::json!({"patch_size": 16, "merge_size": 2, "min_pixels": 65536, "max_pixels": 16777216})
+        }
+        _ => unreachable!(),
+    }
+}
+
+/// Embodied VQA over one G1 episode whose frames were extracted by
+/// `pipeline frames` at `--max-side 448` (448x336) and at full size
+/// (640x480): (vqa dataset, frames at 448, full-size frames).
+fn g1_embodied_with_frames(dir: &Path) -> (PathBuf, PathBuf, PathBuf) {
+    let emb = dir.join("emb");
+    let o = run(&[
+        "make-embodied-vqa",
+        "--chunks",
+        repo()
+            .join("tests/data/golden/frames_input_v1")
+            .to_str()
+            .unwrap(),
+        "--out",
+        emb.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", text(&o));
+    let frames = |side: &str| {
+        let out = dir.join(format!("frames-{side}"));
+        let o = run(&[
+            "frames",
+            "--from",
+            emb.to_str().unwrap(),
+            "--video-root",
+            g1().to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+            "--max-side",
+            side,
+            "--ffmpeg",
+            ffmpeg().to_str().unwrap(),
+            "--no-progress",
+        ]);
+        assert!(o.status.success(), "{}", text(&o));
+        out
+    };
+    (emb.clone(), frames("448"), frames("0"))
+}
+
+fn frames_mix_config(dir: &Path, emb: &Path, source_extra: &str, preset: &str) -> PathBuf {
+    let text = format!(
+        r#"seed = 0
+global_batch = 4
+steps_per_unit = 2
+
+[tokens]
+action_offset = 151669
+action_count = 4096
+
+[tokens.vlm]
+tokenizer = "{qwen3}"
+template = "qwen-vl"
+system = "{SYSTEM}"
+vision = "{preset}"
+
+[pack]
+max_len = 1024
+world_size = 2
+label_newline = true
+
+[[sources]]
+id = "embodied_vqa"
+path = "{emb}"
+{source_extra}
+
+[[stage]]
+id = 2
+steps = 2
+
+[[stage.sources]]
+source = "embodied_vqa"
+weight = 1.0
+"#,
+        qwen3 = repo()
+            .join("assets/tokenizers/qwen3/tokenizer.json")
+            .display(),
+        emb = emb.display(),
+    );
+    let p = dir.join(format!("mix-{preset}.toml"));
+    std::fs::write(&p, text).unwrap();
+    p
+}
+
+#[test]
+fn frames_are_counted_at_the_size_the_trainer_gets_under_each_models_preset() {
+    let t = tempfile::tempdir().unwrap();
+    let (emb, small, full) = g1_embodied_with_frames(t.path());
+    for preset in ["qwen2-vl", "qwen3-vl"] {
+        for (frames, side) in [(&small, "448"), (&full, "full")] {
+            let extra = format!("images = \"{}\"", frames.display());
+            let cfg = frames_mix_config(t.path(), &emb, &extra, preset);
+            let stream = t.path().join(format!("stream-{preset}-{side}"));
+            let o = mix(&cfg, &stream);
+            assert!(o.status.success(), "{}", text(&o));
+            let rule = &manifest_attrs(&stream)["token_rule"];
+            assert_eq!(rule["vision_preset"], preset);
+            assert_eq!(rule["vision"], preset_values(preset));
+            assert_eq!(rule["vocab_size"], 151_669 + 4096);
+            // Hugging Face's image processor on the decoded stored frames.
+            let spec = serde_json::json!({
+                "tokenizer": repo().join("assets/tokenizers/qwen3/tokenizer.json"),
+                "offset": 151669, "count": 4096, "system": SYSTEM, "render_text": true,
+                "vision": preset_values(preset), "processor": "hf",
+                "sources": {"embodied_vqa": {"image_root": null, "frame_size": null, "images": frames}},
+            });
+            let spec_path = t.path().join(format!("spec-{preset}-{side}.json"));
+            std::fs::write(&spec_path, spec.to_string()).unwrap();
+            let py = |script: &str, args: &[&Path]| {
+                let o = Command::new(python())
+                    .arg(repo().join("tests/python").join(script))
+                    .args(args)
+                    .output()
+                    .unwrap();
+                assert!(o.status.success(), "{preset} {side} {script}: {}", text(&o));
+                String::from_utf8_lossy(&o.stdout).into_owned()
+            };
+            let report = py("check_vlm_tokens.py", &[&stream, &spec_path]);
+            assert!(
+                report.contains("checked 8 samples, max |diff| 0"),
+                "{report}"
+            );
+            // The packed ids and labels (Qwen's: the `\n` after <|im_end|> trains).
+            let packed = t.path().join(format!("packed-{preset}-{side}"));
+            let o = pack(&cfg, &packed, &[]);
+            assert!(o.status.success(), "{}", text(&o));
+            let report = py("check_packed.py", &[&stream, &packed, &spec_path]);
+            assert!(report.contains("8 samples"), "{report}");
+        }
+    }
+}
+
+#[test]
+fn a_declared_frame_size_that_the_stored_frames_do_not_have_is_refused() {
+    let t = tempfile::tempdir().unwrap();
+    let (emb, small, full) = g1_embodied_with_frames(t.path());
+    let declared = "frame_size = [480, 640]\n";
+    let extra = format!("{declared}images = \"{}\"", small.display());
+    let cfg = frames_mix_config(t.path(), &emb, &extra, "qwen2-vl");
+    let o = mix(&cfg, &t.path().join("refused"));
+    assert!(!o.status.success());
+    let msg = text(&o);
+    assert!(
+        msg.contains("sources.embodied_vqa.frame_size")
+            && msg.contains("640x480")
+            && msg.contains("448x336"),
+        "{msg}"
+    );
+    assert!(!t.path().join("refused/manifest.json").exists());
+    // Full-size frames agree with the declaration: 391 tokens per frame.
+    let extra = format!("{declared}images = \"{}\"", full.display());
+    let cfg = frames_mix_config(t.path(), &emb, &extra, "qwen2-vl");
+    let o = mix(&cfg, &t.path().join("agrees"));
+    assert!(o.status.success(), "{}", text(&o));
+    // Without the declaration the 448x336 frames count 192 tokens, not the
+    // full frame's 391 (Qwen2-VL: 24 x 32 / 4 and 34 x 46 / 4 merged
+    // patches): one frame per sample, 199 fewer tokens each.
+    let extra = format!("images = \"{}\"", small.display());
+    let cfg = frames_mix_config(t.path(), &emb, &extra, "qwen2-vl");
+    let o = mix(&cfg, &t.path().join("small"));
+    assert!(o.status.success(), "{}", text(&o));
+    let tokens = |d: &str| {
+        let m = records::MixAttrs::open(&t.path().join(d)).unwrap();
+        m.attrs.sources[0]["mean_tokens"].as_f64().unwrap()
+    };
+    assert_eq!(tokens("agrees") - tokens("small"), 199.0);
+}
+
+#[test]
+fn best_fit_steps_pack_every_sample_once_and_pad_less() {
+    // The golden stage's samples (834-token action samples, VQA of ~100 to
+    // 600) on 4 ranks of 2,048: the stream's steps leave most sequences
+    // part-empty; best fit from a 16-sample window fills them.
+    let t = tempfile::tempdir().unwrap();
+    let (next_dir, best_dir) = (t.path().join("next"), t.path().join("best"));
+    std::fs::create_dir_all(&next_dir).unwrap();
+    std::fs::create_dir_all(&best_dir).unwrap();
+    let next = pack_config(&next_dir, 2048, 4, "");
+    let best = pack_config(&best_dir, 2048, 4, "fit = \"best\"\nlookahead = 16\n");
+    let stream = t.path().join("stream");
+    let o = mix(&best, &stream);
+    assert!(o.status.success(), "{}", text(&o));
+    let padding = |cfg: &Path, out: &Path, workers: &str| {
+        let o = pack(cfg, out, &["--workers", workers]);
+        assert!(o.status.success(), "{}", text(&o));
+        let m = records::PackAttrs::open(out).unwrap();
+        (m.attrs.padding_fraction, m.attrs.batching.clone())
+    };
+    let (p_next, _) = padding(&next, &t.path().join("packed-next"), "2");
+    let packed = t.path().join("packed-best");
+    let (p_best, batching) = padding(&best, &packed, "2");
+    assert_eq!(
+        batching,
+        serde_json::json!({"mode": "best_fit", "lookahead": 16})
+    );
+    // Every sample once, each rank exactly the plan the Python script
+    // recomputes from the stream's token counts, ids and labels as
+    // tokenized in Python.
+    check_packed(&stream, &packed, &best_dir);
+    assert!(
+        p_best < 0.5 * p_next,
+        "best fit {p_best} vs next fit {p_next}"
+    );
+    // One worker or two: the same bytes.
+    let one = t.path().join("packed-best-1");
+    padding(&best, &one, "1");
+    assert_same_dataset(&packed, &one);
 }

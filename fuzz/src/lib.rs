@@ -12,8 +12,8 @@ use std::io::Cursor;
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 
-use ingest::formats::ros::msgdef::{self, Schema};
-use ingest::formats::ros::{cdr, ros1ser, BagFile, Connection, Decoder, McapBag, RawMessage};
+use recordings::msgdef::{self, Schema};
+use recordings::{cdr, ros1ser, BagFile, Connection, Decoder, McapBag, RawMessage};
 
 /// The targets, by name (the `fuzz_targets/<name>.rs` files and the
 /// `fuzz/regressions/<name>/` folders).
@@ -87,7 +87,7 @@ pub fn mcap(data: &[u8]) {
 
 pub fn ros1bag(data: &[u8]) {
     let p = scratch("bag", data);
-    if let Ok(bag) = ingest::formats::ros::rosbag1::Ros1Bag::open(&p) {
+    if let Ok(bag) = recordings::rosbag1::Ros1Bag::open(&p) {
         read_recording(&bag);
     }
 }
@@ -98,7 +98,7 @@ fn schemas(files: &[&str]) -> Vec<(String, Connection)> {
     let mut out: Vec<(String, Connection)> = Vec::new();
     for f in files {
         let path = repo().join(f);
-        let bag = ingest::formats::ros::open_bag(&path).expect("bundled recording opens");
+        let bag = recordings::open_bag(&path).expect("bundled recording opens");
         for c in bag.connections() {
             let name = msgdef::normalize_type_name(&c.msgtype);
             if !out.iter().any(|(n, _)| *n == name) {
@@ -159,7 +159,7 @@ fn decode_with(set: &[(String, Connection)], data: &[u8], generic: fn(&Schema, &
         .map(|t| t.fields.iter().map(|f| f.name.as_str()).collect())
         .unwrap_or_default();
     if let Some(p) = d.projection(&names) {
-        let mut scratch = ingest::formats::ros::projection::Scratch::default();
+        let mut scratch = recordings::projection::Scratch::default();
         let projected = p.read(msg, &mut scratch).is_ok();
         assert_eq!(
             projected, slow,

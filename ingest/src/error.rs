@@ -38,7 +38,7 @@ pub enum IngestError {
     Config { field: String, reason: String },
     /// A robot recording (ROS bag, MCAP) that could not be read or decoded.
     #[error(transparent)]
-    Recording(#[from] crate::formats::ros::RosError),
+    Recording(#[from] recordings::RosError),
     /// A record file (`stats.json`, a dataset of a known kind) that breaks
     /// its contract.
     #[error(transparent)]
@@ -114,7 +114,14 @@ impl IngestError {
                 record: None,
                 reason: reason.clone(),
             },
-            IngestError::Recording(e) => e.to_failure(),
+            IngestError::Recording(e) => {
+                let (path, record, reason) = e.parts();
+                jobs::UnitFailure {
+                    file: Some(path.display().to_string()),
+                    record,
+                    reason,
+                }
+            }
             IngestError::Records(e) => jobs::UnitFailure {
                 file: e.path().map(|p| p.display().to_string()),
                 record: None,

@@ -3,9 +3,9 @@
 //! The crate is laid out the way data moves through it:
 //!
 //! * [`formats`]: bytes to records — TFRecord framing, `tf.train.Example`,
-//!   HDF5, Arrow columns of any physical type, ROS containers and message
-//!   decoding. No config, no jobs: a format reader knows files, not
-//!   pipelines.
+//!   HDF5, Arrow columns of any physical type. No config, no jobs: a format
+//!   reader knows files, not pipelines. ROS containers and message decoding
+//!   are the `recordings` crate, for the same reason.
 //! * [`sources`]: one module per `type =` of a `[[sources]]` entry, each with
 //!   its own options and their validation; a [`Source`] lists episodes from
 //!   metadata and reads them as validated episodes in raw units.
@@ -25,6 +25,7 @@ mod once;
 pub mod sources;
 pub mod stages;
 pub mod transform;
+pub mod validate;
 
 pub use config::{
     ActionSource, AgibotOptions, AlohaOptions, AlohaVariant, BagOptions, ChunkConfig, Clock,

@@ -96,6 +96,31 @@ impl UnitFailure {
             reason: reason.into(),
         }
     }
+
+    /// A payload that does not deserialize as the job's own unit type (a job
+    /// folder written by another build, or edited by hand).
+    pub fn bad_payload(e: impl std::fmt::Display) -> Self {
+        UnitFailure::new(format!("bad unit payload: {e}"))
+    }
+}
+
+/// A shard error as a unit failure: the file it names, and the reason.
+impl From<shards::ShardError> for UnitFailure {
+    fn from(e: shards::ShardError) -> Self {
+        let (file, reason) = e.parts();
+        UnitFailure {
+            file: file.map(|p| p.display().to_string()),
+            record: None,
+            reason,
+        }
+    }
+}
+
+impl UnitSpec {
+    /// The payload as the job's unit type (`plan` wrote it from one).
+    pub fn payload_as<T: serde::de::DeserializeOwned>(&self) -> Result<T, UnitFailure> {
+        serde_json::from_value(self.payload.clone()).map_err(UnitFailure::bad_payload)
+    }
 }
 
 /// Errors of the job machinery itself (not of a unit).

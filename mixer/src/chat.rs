@@ -53,6 +53,106 @@ impl Default for VisionRule {
     }
 }
 
+/// The resize rules of the models' own `preprocessor_config.json`, by name:
+/// the rule must be the one of the model the stream trains, and a name
+/// cannot drift the way four copied numbers can.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub enum VisionPreset {
+    /// Qwen2-VL: patch 14, merge 2, 3,136 to 12,845,056 pixels.
+    #[serde(rename = "qwen2-vl")]
+    Qwen2Vl,
+    /// Qwen2.5-VL: the same rule as Qwen2-VL.
+    #[serde(rename = "qwen2.5-vl")]
+    Qwen25Vl,
+    /// Qwen3-VL: patch 16, merge 2, 65,536 to 16,777,216 pixels
+    /// (`size = {shortest_edge, longest_edge}` in its config).
+    #[serde(rename = "qwen3-vl")]
+    Qwen3Vl,
+}
+
+impl VisionPreset {
+    pub fn rule(self) -> VisionRule {
+        match self {
+            VisionPreset::Qwen2Vl | VisionPreset::Qwen25Vl => VisionRule::default(),
+            VisionPreset::Qwen3Vl => VisionRule {
+                patch_size: 16,
+                merge_size: 2,
+                min_pixels: 65_536,
+                max_pixels: 16_777_216,
+            },
+        }
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            VisionPreset::Qwen2Vl => "qwen2-vl",
+            VisionPreset::Qwen25Vl => "qwen2.5-vl",
+            VisionPreset::Qwen3Vl => "qwen3-vl",
+        }
+    }
+}
+
+/// `tokens.vlm.vision`: a model's preset by name, or the rule spelled out.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(untagged, try_from = "serde_json::Value")]
+pub enum VisionSpec {
+    Preset(VisionPreset),
+    Rule(VisionRule),
+}
+
+impl TryFrom<serde_json::Value> for VisionSpec {
+    type Error = String;
+    /// A name must be a preset's and a table the rule's four fields, each
+    /// refused with what is accepted (an untagged enum's error names neither).
+    fn try_from(v: serde_json::Value) -> Result<Self, String> {
+        const ALL: [VisionPreset; 3] = [
+            VisionPreset::Qwen2Vl,
+            VisionPreset::Qwen25Vl,
+            VisionPreset::Qwen3Vl,
+        ];
+        match v {
+            serde_json::Value::String(name) => ALL
+                .into_iter()
+                .find(|p| p.name() == name)
+                .map(VisionSpec::Preset)
+                .ok_or_else(|| {
+                    let names: Vec<&str> = ALL.iter().map(|p| p.name()).collect();
+                    format!("unknown vision preset {name:?} (presets: {})", names.join(", "))
+                }),
+            v @ serde_json::Value::Object(_) => serde_json::from_value(v)
+                .map(VisionSpec::Rule)
+                .map_err(|e| format!("vision table: {e}")),
+            other => Err(format!(
+                "vision must be a preset name or a table of patch_size, merge_size, min_pixels, max_pixels, not {other}"
+            )),
+        }
+    }
+}
+
+impl Default for VisionSpec {
+    /// The rule written out with Qwen2-VL's values (what a config without
+    /// `vision` always meant).
+    fn default() -> Self {
+        VisionSpec::Rule(VisionRule::default())
+    }
+}
+
+impl VisionSpec {
+    pub fn rule(&self) -> VisionRule {
+        match self {
+            VisionSpec::Preset(p) => p.rule(),
+            VisionSpec::Rule(r) => *r,
+        }
+    }
+
+    pub fn preset(&self) -> Option<VisionPreset> {
+        match self {
+            VisionSpec::Preset(p) => Some(*p),
+            VisionSpec::Rule(_) => None,
+        }
+    }
+}
+
 impl VisionRule {
     /// Resized `(height, width)` of an image, as the processor computes it
     /// (Python's `round`, ties to even).
@@ -228,14 +328,18 @@ impl ChatEncoder {
     }
 
     /// Ids with every pad run expanded, and the loss mask (a token trains
-    /// when it starts inside a train span).
-    pub fn encode(&self, r: &Rendered) -> Result<Encoded, String> {
+    /// when it starts inside a train span or, with `newline`, is the `\n`
+    /// right after one).
+    pub fn encode(&self, r: &Rendered, newline: bool) -> Result<Encoded, String> {
         let e = self.encode_text(&r.text, true)?;
         let mut ids = Vec::with_capacity(e.len());
         let mut train = Vec::with_capacity(e.len());
         let mut images = r.image_tokens.iter();
         for (&id, &(start, _)) in e.get_ids().iter().zip(e.get_offsets()) {
-            let t = r.train.iter().any(|s| s.contains(&start));
+            let t = r
+                .train
+                .iter()
+                .any(|s| s.contains(&start) || (newline && start == s.end));
             let run = if id == self.image_pad {
                 *images
                     .next()
@@ -273,6 +377,44 @@ mod tests {
         let (h, w) = r.resize(10_000, 10_000).unwrap();
         assert!(h * w <= r.max_pixels && h % 28 == 0 && w % 28 == 0);
         assert!(r.image_tokens(1, 300).is_err());
+    }
+
+    #[test]
+    fn presets_are_the_models_preprocessor_configs() {
+        let q2 = VisionPreset::Qwen2Vl.rule();
+        assert_eq!(q2, VisionPreset::Qwen25Vl.rule());
+        assert_eq!(
+            (q2.patch_size, q2.min_pixels, q2.max_pixels),
+            (14, 3136, 12_845_056)
+        );
+        // 448x336 = 16 x 12 multiples of 28: 32 x 24 patches / 4.
+        assert_eq!(q2.image_tokens(336, 448).unwrap(), 192);
+        let q3 = VisionPreset::Qwen3Vl.rule();
+        // Multiples of 32: 640x480 = 40 x 30 patches / 4; 448x336 ->
+        // 448x320 (336 / 32 = 10.5 rounds to even 10): 28 x 20 / 4.
+        assert_eq!(q3.image_tokens(480, 640).unwrap(), 300);
+        assert_eq!(q3.resize(336, 448).unwrap(), (320, 448));
+        assert_eq!(q3.image_tokens(336, 448).unwrap(), 140);
+        // Below 65,536 pixels Qwen3-VL scales up: 160x120 -> 320x224.
+        assert_eq!(q3.resize(120, 160).unwrap(), (224, 320));
+        let spec: VisionSpec = serde_json::from_str("\"qwen3-vl\"").unwrap();
+        assert_eq!(
+            (spec.rule(), spec.preset()),
+            (q3, Some(VisionPreset::Qwen3Vl))
+        );
+        let table: VisionSpec = serde_json::from_str(
+            r#"{"patch_size": 16, "merge_size": 2, "min_pixels": 1, "max_pixels": 9}"#,
+        )
+        .unwrap();
+        assert_eq!(table.preset(), None);
+        let e = serde_json::from_str::<VisionSpec>("\"qwen9-vl\"").unwrap_err();
+        assert!(
+            e.to_string()
+                .contains("presets: qwen2-vl, qwen2.5-vl, qwen3-vl"),
+            "{e}"
+        );
+        let e = serde_json::from_str::<VisionSpec>(r#"{"patch": 14}"#).unwrap_err();
+        assert!(e.to_string().contains("patch"), "{e}");
     }
 
     #[test]

@@ -74,9 +74,11 @@ pub struct VlmConfig {
     /// System prompt rendered before every sample ("" for none).
     #[serde(default)]
     pub system: String,
-    /// The processor's image resize rule.
+    /// The processor's image resize rule: a model preset (`"qwen2-vl"`,
+    /// `"qwen2.5-vl"`, `"qwen3-vl"`) or a table of its four numbers
+    /// (default: Qwen2-VL's).
     #[serde(default)]
-    pub vision: crate::chat::VisionRule,
+    pub vision: crate::chat::VisionSpec,
 }
 
 /// How `pipeline pack` lays a stage's samples into sequences.
@@ -92,11 +94,49 @@ pub struct PackConfig {
     /// Which tokens carry loss.
     #[serde(default)]
     pub labels: LabelRule,
+    /// With `labels = "assistant"`, the `\n` after each assistant turn's
+    /// `<|im_end|>` carries loss too, as in Qwen's fine-tuning code (its
+    /// targets are content + `<|im_end|>` + `\n`); off, the turn's loss
+    /// ends at `<|im_end|>`.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub label_newline: bool,
     /// Token-budget batches: consecutive stream samples are grouped into
     /// steps of at most this many tokens (all ranks together) instead of
     /// the stream's `global_batch` samples per step.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub tokens_per_step: Option<u64>,
+    /// `"next"`: each rank's samples of a step next-fit into sequences
+    /// (the stream's steps, or token-budget steps). `"best"`: steps of one
+    /// `max_len` sequence per rank, filled best-fit from a window of the
+    /// next `lookahead` stream samples (pack.rs says how).
+    #[serde(default, skip_serializing_if = "FitRule::is_next")]
+    pub fit: FitRule,
+    /// Samples the best-fit window holds (`fit = "best"`).
+    #[serde(default = "d_lookahead", skip_serializing_if = "is_d_lookahead")]
+    pub lookahead: u64,
+}
+
+/// How samples are placed into sequences.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum FitRule {
+    #[default]
+    Next,
+    Best,
+}
+
+impl FitRule {
+    fn is_next(&self) -> bool {
+        *self == FitRule::Next
+    }
+}
+
+fn d_lookahead() -> u64 {
+    64
+}
+
+fn is_d_lookahead(v: &u64) -> bool {
+    *v == d_lookahead()
 }
 
 fn one() -> u64 {
@@ -151,6 +191,12 @@ pub struct SourceDef {
     /// exact token counts.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub frame_size: Option<[u64; 2]>,
+    /// The `images` dataset (`pipeline frames --from <this source>`) the
+    /// trainer loads the samples' video frames from: with exact counts,
+    /// each frame is counted at the size stored there, and a `frame_size`
+    /// that disagrees with it is refused.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub images: Option<PathBuf>,
 }
 
 /// Whether weights share out samples or tokens.
@@ -333,6 +379,9 @@ impl MixConfig {
             if let Some(r) = s.image_root.as_mut() {
                 fix(r);
             }
+            if let Some(r) = s.images.as_mut() {
+                fix(r);
+            }
         }
         if let Some(v) = cfg.tokens.vlm.as_mut() {
             fix(&mut v.tokenizer);
@@ -365,12 +414,28 @@ impl MixConfig {
         }
         if let Some(v) = &self.tokens.vlm {
             v.vision
+                .rule()
                 .validate()
                 .map_err(|r| MixError::config("tokens.vlm.vision", r))?;
         }
         if let Some(p) = &self.pack {
             if p.max_len == 0 {
                 return Err(MixError::config("pack.max_len", "must be >= 1"));
+            }
+            if p.label_newline && p.labels != LabelRule::Assistant {
+                return Err(MixError::config(
+                    "pack.label_newline",
+                    "only applies to labels = \"assistant\" (the other rules do not end at a turn)",
+                ));
+            }
+            if p.fit == FitRule::Best && p.tokens_per_step.is_some() {
+                return Err(MixError::config(
+                    "pack.fit",
+                    "\"best\" makes its own steps (one max_len sequence per rank): remove tokens_per_step",
+                ));
+            }
+            if p.fit == FitRule::Best && p.lookahead == 0 {
+                return Err(MixError::config("pack.lookahead", "must be >= 1"));
             }
             if p.tokens_per_step == Some(0) {
                 return Err(MixError::config("pack.tokens_per_step", "must be >= 1"));
@@ -402,6 +467,12 @@ impl MixConfig {
                         "{:?} must be non-empty ASCII letters, digits, `_`, `-` or `.`",
                         s.id
                     ),
+                ));
+            }
+            if s.images.is_some() && self.tokens.vlm.is_none() {
+                return Err(MixError::config(
+                    format!("sources[{k}].images"),
+                    "sizes the frames for exact counts only: add [tokens.vlm], or remove images",
                 ));
             }
             if !ids.insert(s.id.as_str()) {
@@ -512,5 +583,23 @@ mod tests {
         assert!(e.to_string().contains("(0, 1]"), "{e}");
         let e = load("bogus = 1\n").unwrap_err();
         assert!(e.to_string().contains("bogus"), "{e}");
+        let stage = "[[stage]]\nid = 1\n[[stage.sources]]\nsource = \"a\"\nweight = 1\n";
+        let e = MixConfig::from_toml(
+            &format!(
+                "global_batch = 4\n[[sources]]\nid = \"a\"\npath = \"a\"\nimages = \"f\"\n{stage}"
+            ),
+            Path::new("t"),
+            Path::new("."),
+        )
+        .unwrap_err();
+        assert!(
+            e.to_string().contains("sources[0].images") && e.to_string().contains("[tokens.vlm]"),
+            "{e}"
+        );
+        let e = load(&format!(
+            "[pack]\nmax_len = 8\nlabels = \"all\"\nlabel_newline = true\n{stage}"
+        ))
+        .unwrap_err();
+        assert!(e.to_string().contains("pack.label_newline"), "{e}");
     }
 }

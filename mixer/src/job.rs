@@ -54,6 +54,14 @@ pub(crate) fn source_inputs(mixer: &Mixer) -> Result<Vec<InputFile>, MixError> {
             bytes,
             xxh3,
         });
+        if let Some(f) = &s.frames {
+            let (bytes, xxh3) = shards::fsio::file_xxh3(&f.path().join(shards::MANIFEST_FILE))?;
+            inputs.push(InputFile {
+                path: format!("{}/images/{}", s.id, shards::MANIFEST_FILE),
+                bytes,
+                xxh3,
+            });
+        }
     }
     inputs.sort_by(|a, b| a.path.cmp(&b.path));
     Ok(inputs)
@@ -150,14 +158,21 @@ impl<'a> MixJob<'a> {
     /// How `tokens` was counted (FORMAT.md, `mixed_samples`).
     fn token_rule(&self, t: &TokenConfig) -> Value {
         match (&t.vlm, self.mixer.vlm()) {
-            (Some(v), Some(c)) => json!({
-                "rule": "exact",
-                "tokenizer_xxh3": c.tokenizer_xxh3,
-                "template": v.template,
-                "system": v.system,
-                "vision": v.vision,
-                "action": if t.render_text { "<act_N> tokens in the assistant turn" } else { "code_len ids after the rendered text" },
-            }),
+            (Some(v), Some(c)) => {
+                let mut rule = json!({
+                    "rule": "exact",
+                    "tokenizer_xxh3": c.tokenizer_xxh3,
+                    "template": v.template,
+                    "system": v.system,
+                    "vision": v.vision.rule(),
+                    "action": if t.render_text { "<act_N> tokens in the assistant turn" } else { "code_len ids after the rendered text" },
+                    "vocab_size": c.vocab_size,
+                });
+                if let Some(p) = v.vision.preset() {
+                    rule["vision_preset"] = json!(p.name());
+                }
+                rule
+            }
             _ => json!({
                 "text": format!("ceil(chars / {})", t.chars_per_token),
                 "image_tokens": t.image_tokens,
@@ -224,8 +239,7 @@ impl Job for MixJob<'_> {
         Ok(units)
     }
     fn run_unit(&self, unit: &UnitSpec, ctx: &UnitContext) -> Result<UnitOutput, UnitFailure> {
-        let p: UnitPayload = serde_json::from_value(unit.payload.clone())
-            .map_err(|e| UnitFailure::new(format!("bad unit payload: {e}")))?;
+        let p: UnitPayload = unit.payload_as()?;
         let (written, rows) = self
             .run_range(unit.id, p.start, p.end)
             .map_err(|e| UnitFailure {

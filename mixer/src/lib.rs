@@ -15,6 +15,7 @@
 pub mod chat;
 mod config;
 mod error;
+mod frames;
 mod job;
 mod pack;
 pub mod quota;
@@ -23,10 +24,11 @@ mod stream;
 mod vocab;
 
 pub use config::{
-    ChatTemplate, LabelRule, MixConfig, PackConfig, Rule, SourceDef, StageConfig, StageSource,
-    TokenConfig, VlmConfig, WeightBy,
+    ChatTemplate, FitRule, LabelRule, MixConfig, PackConfig, Rule, SourceDef, StageConfig,
+    StageSource, TokenConfig, VlmConfig, WeightBy,
 };
 pub use error::MixError;
+pub use frames::FrameSizes;
 pub use job::{samples_batch, write_stream, MixJob, WriteOptions, MIX_JOB_DIR};
 pub use pack::{write_packed, PackJob, IGNORE_INDEX, PACK_JOB_DIR};
 pub use records::perm;

@@ -15,6 +15,22 @@
 //! tokens instead of samples while the stage keeps the stream's
 //! proportions; within such a step each sample goes to the least-loaded
 //! rank, which balances tokens across ranks.
+//!
+//! Best-fit steps (`fit = "best"`) waste least: packing within a step of
+//! the stream cannot fill a sequence whose rank's samples do not add up to
+//! it (8 samples of ~350 tokens on a rank of a 4096-token step pad 30%).
+//! A step is instead one `max_len` sequence per rank, filled from a window
+//! of the next `lookahead` stream samples: each window sample in stream
+//! order goes to the sequence with the least room that still holds it
+//! (ties to the lower rank), and as one is placed the next stream sample
+//! joins the window; the step closes when no waiting sample fits any
+//! sequence, and the ones left wait, in order, for the next step. The
+//! plan is a pure function of the stream's token counts, computed whole
+//! before any unit runs, so every sample is packed exactly once, ranks are
+//! disjoint and resuming at any step gives the same bytes. A step's first
+//! sample is always the oldest waiting one (every sequence is empty
+//! then), so no sample waits behind the window for long; the stage keeps
+//! the stream's proportions up to the window.
 
 use std::path::{Path, PathBuf};
 
@@ -29,7 +45,7 @@ use serde::{Deserialize, Serialize};
 use serde_json::{json, Value};
 use shards::{InputFile, RecordKind, WrittenShard};
 
-use crate::config::{LabelRule, MixConfig, PackConfig};
+use crate::config::{FitRule, LabelRule, MixConfig, PackConfig};
 use crate::source::{ImageTokens, VlmCounter};
 use crate::stream::{Mixer, Sample};
 use crate::MixError;
@@ -58,8 +74,8 @@ pub struct PackJob<'a> {
     mixer: &'a Mixer,
     cfg: &'a MixConfig,
     pack: PackConfig,
-    /// First stream position of every output step, and the end.
-    starts: Vec<u64>,
+    /// Which stream positions each output step holds.
+    plan: StepPlan,
     /// The mixer's: the tokenizer that counted the stream encodes it.
     counter: &'a VlmCounter,
     out: PathBuf,
@@ -86,17 +102,20 @@ impl<'a> PackJob<'a> {
             ));
         }
         mixer.check_world(0, pack.world_size)?;
-        let starts = match pack.tokens_per_step {
-            None => (0..=mixer.steps())
-                .map(|s| s * mixer.global_batch())
-                .collect(),
-            Some(n) => budget_steps(mixer, n)?,
+        let plan = match (pack.fit, pack.tokens_per_step) {
+            (FitRule::Best, _) => StepPlan::Fit(best_fit_steps(mixer, &pack)?),
+            (FitRule::Next, None) => StepPlan::Ranges(
+                (0..=mixer.steps())
+                    .map(|s| s * mixer.global_batch())
+                    .collect(),
+            ),
+            (FitRule::Next, Some(n)) => StepPlan::Ranges(budget_steps(mixer, n)?),
         };
         Ok(PackJob {
             mixer,
             cfg,
             pack,
-            starts,
+            plan,
             counter,
             out: out.to_path_buf(),
             schema: packed_schema(),
@@ -108,14 +127,20 @@ impl<'a> PackJob<'a> {
         self.mixer
             .sources()
             .iter()
-            .map(|s| ImageTokens::new(self.cfg.source_def(&s.id), self.counter.vision()))
+            .map(|s| {
+                ImageTokens::new(
+                    self.cfg.source_def(&s.id),
+                    self.counter.vision(),
+                    s.frames.as_deref(),
+                )
+            })
             .collect()
     }
 
     /// Ids and labels of one sample, checked against the stream's count.
     fn encode(&self, s: &Sample, images: &mut ImageTokens) -> Result<(Vec<u32>, Vec<i32>), String> {
         let r = self.counter.render(s.body, images)?;
-        let e = self.counter.encoder().encode(&r)?;
+        let e = self.counter.encoder().encode(&r, self.pack.label_newline)?;
         if e.ids.len() as u64 != s.body.tokens {
             return Err(format!(
                 "encodes to {} tokens where the stream counted {}",
@@ -224,13 +249,22 @@ impl<'a> PackJob<'a> {
         let mut images = self.images();
         let mut d = UnitData::default();
         for step in start..end {
-            let (lo, hi) = (self.starts[step as usize], self.starts[step as usize + 1]);
+            let parts = match &self.plan {
+                StepPlan::Ranges(starts) => {
+                    let (lo, hi) = (starts[step as usize], starts[step as usize + 1]);
+                    self.ranks(lo, hi)
+                }
+                StepPlan::Fit(steps) => steps[step as usize]
+                    .iter()
+                    .map(|rank| rank.iter().map(|&p| self.mixer.slot(p)).collect())
+                    .collect::<Result<_, _>>()?,
+            };
             let mut rows = Vec::new();
-            for (rank, part) in self.ranks(lo, hi).iter().enumerate() {
+            for (rank, part) in parts.iter().enumerate() {
                 rows.extend(self.pack_rank(step, rank as u64, part, &mut images)?);
             }
             d.packs += rows.len() as u64;
-            d.samples += hi - lo;
+            d.samples += parts.iter().map(|r| r.len() as u64).sum::<u64>();
             d.tokens += rows.iter().map(|r| r.input_ids.len() as u64).sum::<u64>();
             w.write(&packed_batch(&rows))?;
         }
@@ -239,14 +273,102 @@ impl<'a> PackJob<'a> {
     }
 
     fn steps(&self) -> u64 {
-        self.starts.len() as u64 - 1
+        match &self.plan {
+            StepPlan::Ranges(starts) => starts.len() as u64 - 1,
+            StepPlan::Fit(steps) => steps.len() as u64,
+        }
+    }
+
+    /// Stream samples in output steps `s..e`.
+    fn samples_in(&self, s: u64, e: u64) -> u64 {
+        match &self.plan {
+            StepPlan::Ranges(starts) => starts[e as usize] - starts[s as usize],
+            StepPlan::Fit(steps) => steps[s as usize..e as usize]
+                .iter()
+                .flatten()
+                .map(|r| r.len() as u64)
+                .sum(),
+        }
     }
 
     fn batching(&self) -> Value {
-        match self.pack.tokens_per_step {
-            None => json!({"mode": "samples", "samples_per_step": self.mixer.global_batch()}),
-            Some(n) => json!({"mode": "tokens", "tokens_per_step": n}),
+        match (self.pack.fit, self.pack.tokens_per_step) {
+            (FitRule::Best, _) => json!({"mode": "best_fit", "lookahead": self.pack.lookahead}),
+            (FitRule::Next, None) => {
+                json!({"mode": "samples", "samples_per_step": self.mixer.global_batch()})
+            }
+            (FitRule::Next, Some(n)) => json!({"mode": "tokens", "tokens_per_step": n}),
         }
+    }
+}
+
+/// The stream positions of each output step.
+enum StepPlan {
+    /// Consecutive positions: the start of every step, and the end.
+    Ranges(Vec<u64>),
+    /// Per step, per rank, the positions of its one sequence in placement order.
+    Fit(Vec<Vec<Vec<u64>>>),
+}
+
+/// The best-fit plan (module docs): per step, per rank, positions.
+fn best_fit_steps(mixer: &Mixer, pack: &PackConfig) -> Result<Vec<Vec<Vec<u64>>>, MixError> {
+    let (w, max, look) = (
+        pack.world_size as usize,
+        pack.max_len,
+        pack.lookahead as usize,
+    );
+    let mut stream = (0..mixer.steps()).flat_map(|step| mixer.step_slots(step));
+    let mut pull = || -> Result<Option<(u64, u64)>, MixError> {
+        let Some(at) = stream.next() else {
+            return Ok(None);
+        };
+        let s = mixer.sample(at);
+        let t = s.body.tokens;
+        if t > max {
+            return Err(MixError::config(
+                "pack.max_len",
+                format!(
+                    "{max} is below stream sample {} ({} of source `{}`, {t} tokens)",
+                    at.index, s.body.id, s.source_id
+                ),
+            ));
+        }
+        Ok(Some((at.index, t)))
+    };
+    let mut waiting: std::collections::VecDeque<(u64, u64)> = Default::default();
+    let mut steps = Vec::new();
+    loop {
+        while waiting.len() < look {
+            match pull()? {
+                Some(x) => waiting.push_back(x),
+                None => break,
+            }
+        }
+        if waiting.is_empty() {
+            return Ok(steps);
+        }
+        let mut room = vec![max; w];
+        let mut ranks = vec![Vec::new(); w];
+        let mut kept = std::collections::VecDeque::new();
+        while let Some((p, t)) = waiting.pop_front() {
+            let best = (0..w)
+                .filter(|&r| room[r] >= t)
+                .min_by_key(|&r| (room[r], r));
+            match best {
+                Some(r) => {
+                    room[r] -= t;
+                    ranks[r].push(p);
+                    if waiting.len() + kept.len() < look {
+                        if let Some(x) = pull()? {
+                            waiting.push_back(x);
+                        }
+                    }
+                }
+                None => kept.push_back((p, t)),
+            }
+        }
+        waiting = kept;
+        steps.push(ranks);
     }
 }
 
@@ -306,7 +428,7 @@ impl Job for PackJob<'_> {
                 UnitSpec {
                     id: k as u32,
                     label: format!("steps {s}-{}", e - 1),
-                    weight: self.starts[e as usize] - self.starts[s as usize],
+                    weight: self.samples_in(s, e),
                     payload: serde_json::to_value(UnitPayload { start: s, end: e })
                         .expect("payload serializes"),
                 }
@@ -314,8 +436,7 @@ impl Job for PackJob<'_> {
             .collect())
     }
     fn run_unit(&self, unit: &UnitSpec, ctx: &UnitContext) -> Result<UnitOutput, UnitFailure> {
-        let p: UnitPayload = serde_json::from_value(unit.payload.clone())
-            .map_err(|e| UnitFailure::new(format!("bad unit payload: {e}")))?;
+        let p: UnitPayload = unit.payload_as()?;
         let d = self
             .run_range(unit.id, p.start, p.end)
             .map_err(|e| UnitFailure {
@@ -356,8 +477,10 @@ impl Job for PackJob<'_> {
                 .ok()
                 .and_then(|v| v.as_str().map(String::from))
                 .unwrap_or_default(),
+            label_newline: self.pack.label_newline,
             ignore_index: IGNORE_INDEX,
             tokenizer_xxh3: self.counter.tokenizer_xxh3.clone(),
+            vocab_size: self.counter.vocab_size,
             packs: t.packs,
             samples: t.samples,
             tokens: t.tokens,

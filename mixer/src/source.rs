@@ -8,6 +8,7 @@
 //! the stream O(1) per sample.
 
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 
 use arrow_array::{Array, RecordBatch};
 use records::{CodeAttrs, CodeColumns, KindAttrs, VqaAttrs, VqaColumns};
@@ -17,7 +18,7 @@ use shards::{OpenOptions, RecordKind, ShardDataset};
 
 use crate::chat::{self, ChatEncoder, VisionRule};
 use crate::config::{SourceDef, TokenConfig, VlmConfig};
-use crate::MixError;
+use crate::{FrameSizes, MixError};
 
 /// Kind-specific facts of a source.
 #[derive(Debug, Clone, PartialEq, Serialize)]
@@ -37,6 +38,8 @@ pub struct LoadedSource {
     pub manifest_xxh3: String,
     pub samples: Vec<SampleBody>,
     pub action: Option<ActionInfo>,
+    /// The stored frame sizes of `sources[].images`, read for exact counts.
+    pub frames: Option<Arc<FrameSizes>>,
 }
 
 impl LoadedSource {
@@ -65,6 +68,10 @@ pub struct VlmCounter {
     render_text: bool,
     /// xxh3 of the base `tokenizer.json`.
     pub tokenizer_xxh3: String,
+    /// Ids the stream can hold: the base vocabulary and the action tokens
+    /// after it (`action_offset + action_count`), the embedding rows the
+    /// trainer's model must have.
+    pub vocab_size: u64,
 }
 
 impl VlmCounter {
@@ -82,9 +89,11 @@ impl VlmCounter {
         Ok(VlmCounter {
             encoder,
             system: v.system.clone(),
-            vision: v.vision,
+            vision: v.vision.rule(),
             render_text: tokens.render_text,
             tokenizer_xxh3,
+            // with_action_tokens refuses an offset other than the base's first free id.
+            vocab_size: tokens.action_offset + tokens.action_count,
         })
     }
 
@@ -122,7 +131,7 @@ impl VlmCounter {
 
     /// Sets every sample's `tokens` to its exact count.
     fn count_all(&self, src: &mut LoadedSource, def: &SourceDef) -> Result<(), MixError> {
-        let mut images = ImageTokens::new(def, self.vision);
+        let mut images = ImageTokens::new(def, self.vision, src.frames.as_deref());
         for (row, s) in src.samples.iter_mut().enumerate() {
             let record = |reason: String| MixError::Record {
                 source_id: def.id.clone(),
@@ -141,19 +150,31 @@ impl VlmCounter {
 pub struct ImageTokens<'a> {
     def: &'a SourceDef,
     rule: VisionRule,
+    frames: Option<&'a FrameSizes>,
     seen: std::collections::HashMap<String, u64>,
 }
 
 impl<'a> ImageTokens<'a> {
-    pub fn new(def: &'a SourceDef, rule: VisionRule) -> Self {
+    /// Video frames are sized by `frames` (the source's `images` dataset)
+    /// when given, else by the declared `frame_size`.
+    pub fn new(def: &'a SourceDef, rule: VisionRule, frames: Option<&'a FrameSizes>) -> Self {
         ImageTokens {
             def,
             rule,
+            frames,
             seen: Default::default(),
         }
     }
 
     pub fn of(&mut self, o: &Observation) -> Result<u64, String> {
+        if let (Some(f), "video_frame") = (self.frames, o.kind) {
+            let key = format!("{}#frame={}", o.path, o.frame_index.unwrap_or(0));
+            let (h, w) = f.get(&key)?;
+            return self
+                .rule
+                .image_tokens(h, w)
+                .map_err(|e| format!("frame {key}: {e}"));
+        }
         if o.kind == "video_frame" {
             let [h, w] = self.def.frame_size.ok_or_else(|| {
                 format!(
@@ -192,6 +213,15 @@ pub fn load_counted(
 ) -> Result<LoadedSource, MixError> {
     let mut src = load_source(&def.id, &def.path, tokens)?;
     if let Some(c) = counter {
+        if let Some(p) = &def.images {
+            let f = FrameSizes::open(&def.id, p)?;
+            if let Some(declared) = def.frame_size {
+                f.check_declared(declared).map_err(|reason| {
+                    MixError::config(format!("sources.{}.frame_size", def.id), reason)
+                })?;
+            }
+            src.frames = Some(Arc::new(f));
+        }
         c.count_all(&mut src, def)?;
     }
     Ok(src)
@@ -281,6 +311,7 @@ fn materialize(
         manifest_xxh3,
         samples,
         action,
+        frames: None,
     })
 }
 

@@ -625,6 +625,7 @@ mod tests {
                 })
                 .collect(),
             action: None,
+            frames: None,
         })
     }
 

@@ -58,8 +58,16 @@ pub struct PackAttrs {
     pub world_size: u64,
     pub max_len: u64,
     pub labels: String,
+    /// The `\n` after each assistant `<|im_end|>` carries loss too (Qwen's
+    /// fine-tuning convention; `pack.label_newline`).
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub label_newline: bool,
     pub ignore_index: i32,
     pub tokenizer_xxh3: String,
+    /// Ids run 0..vocab_size (base vocabulary, then the action tokens): the
+    /// embedding rows the trained model needs.
+    #[serde(default)]
+    pub vocab_size: u64,
     pub packs: u64,
     pub samples: u64,
     pub tokens: u64,

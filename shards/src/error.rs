@@ -45,6 +45,39 @@ pub enum ShardError {
 }
 
 impl ShardError {
+    /// The file the error is about, when it names one, and the reason
+    /// without it: the parts a unit failure reports separately.
+    pub fn parts(&self) -> (Option<&std::path::Path>, String) {
+        match self {
+            ShardError::Io { path, source } => (Some(path), source.to_string()),
+            ShardError::Parquet { path, source } => (Some(path), format!("parquet: {source}")),
+            ShardError::Arrow { path, source } => (Some(path), format!("arrow: {source}")),
+            ShardError::Manifest { path, reason } => {
+                (Some(path), format!("invalid manifest: {reason}"))
+            }
+            ShardError::Checksum {
+                path,
+                expected,
+                actual,
+            } => (
+                Some(path),
+                format!("checksum mismatch: manifest says xxh3 {expected}, file has {actual}"),
+            ),
+            ShardError::Size {
+                path,
+                expected,
+                actual,
+            } => (
+                Some(path),
+                format!("size mismatch: manifest says {expected} bytes, file has {actual}"),
+            ),
+            ShardError::Schema { path, reason } => {
+                (Some(path), format!("schema mismatch: {reason}"))
+            }
+            other => (None, other.to_string()),
+        }
+    }
+
     pub(crate) fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
         ShardError::Io {
             path: path.into(),

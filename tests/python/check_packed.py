@@ -7,10 +7,14 @@ character spans, independently of the packer.
 
 SPEC as for check_vlm_tokens.py. Checks, for every rank of every step: the
 steps are the stream's (or, with a token budget, greedy runs of consecutive
-samples within it), each rank holds exactly its samples (the stream's slot
-ranges, or least-loaded assignment), in stream order;
+samples within it, or best-fit steps of one max_len sequence per rank from
+a window of the next `lookahead` samples), each rank holds exactly its
+samples (the stream's slot ranges, least-loaded assignment, or best fit),
+in that order;
 each sequence is the concatenation of its samples' ids; labels are the id
-on assistant content + its <|im_end|> and -100 elsewhere; position ids
+on assistant content + its <|im_end|> (+ the "\n" after it when attrs
+`label_newline` is set: Qwen's fine-tuning targets) and -100 elsewhere;
+every id is below attrs `vocab_size` = offset + count; position ids
 restart per sample; no sequence exceeds max_len and each one's first
 sample would not have fit the previous one (next-fit). Also reads every
 rank through `vla_stream.PackedStream` and compares with the raw rows.
@@ -35,20 +39,23 @@ ASSISTANT = "<|im_start|>assistant\n"
 END = "<|im_end|>"
 
 
-def train_spans(text):
+def train_spans(text, newline):
     spans, at = [], 0
     while (k := text.find(ASSISTANT, at)) >= 0:
         start = k + len(ASSISTANT)
         end = text.index(END, start) + len(END)
+        if newline:
+            assert text[end] == "\n"
+            end += 1
         spans.append((start, end))
         at = end
     return spans
 
 
-def expected(row, spec, src, tok):
+def expected(row, spec, src, tok, newline):
     text = render(row, spec, src)
     enc = tok.encode(text, add_special_tokens=False)
-    spans = train_spans(text)
+    spans = train_spans(text, newline)
     labels = [i if any(a <= s < b for a, b in spans) else -100 for i, (s, _) in zip(enc.ids, enc.offsets)]
     return enc.ids, labels
 
@@ -74,6 +81,37 @@ def expected_steps(stream, attrs):
     return steps
 
 
+def best_fit_plan(stream, attrs):
+    """FORMAT.md `best_fit`: per step, per rank, the positions of its one
+    sequence, from a window of the next `lookahead` samples in stream order,
+    each to the open sequence with the least room that holds it."""
+    order = sorted(stream)
+    w, cap, look = attrs["world_size"], attrs["max_len"], attrs["batching"]["lookahead"]
+    nxt, waiting, steps = 0, [], []
+    while True:
+        while len(waiting) < look and nxt < len(order):
+            waiting.append(order[nxt])
+            nxt += 1
+        if not waiting:
+            return steps
+        room, ranks, kept = [cap] * w, [[] for _ in range(w)], []
+        while waiting:
+            i = waiting.pop(0)
+            t = stream[i]["tokens"]
+            fits = [r for r in range(w) if room[r] >= t]
+            if not fits:
+                kept.append(i)
+                continue
+            r = min(fits, key=lambda r: (room[r], r))
+            room[r] -= t
+            ranks[r].append(i)
+            if len(waiting) + len(kept) < look and nxt < len(order):
+                waiting.append(order[nxt])
+                nxt += 1
+        waiting = kept
+        steps.append(ranks)
+
+
 def expected_ranks(positions, stream, attrs):
     """Each rank's stream positions of one step: the stream's slot ranges, or
     each sample to the least-loaded rank (ties to the lower rank)."""
@@ -92,14 +130,14 @@ def expected_ranks(positions, stream, attrs):
     return ranks
 
 
-def check_packs(ps, stream, spec, tok, max_len):
+def check_packs(ps, stream, spec, tok, max_len, newline):
     """One rank's sequences at one step: ids, labels, positions, next-fit."""
     prev = None
     for p in ps:
         ids, labels, pos, lens = [], [], [], []
         for i in p["sample_index"]:
             r = stream[i]
-            e_ids, e_labels = expected(r, spec, spec["sources"][r["source"]], tok)
+            e_ids, e_labels = expected(r, spec, spec["sources"][r["source"]], tok, newline)
             assert len(e_ids) == r["tokens"], (i, len(e_ids), r["tokens"])
             ids += e_ids
             labels += e_labels
@@ -107,6 +145,7 @@ def check_packs(ps, stream, spec, tok, max_len):
             lens.append(len(e_ids))
         where = (p["step"], p["rank"], p["pack"])
         assert p["input_ids"] == ids, (where, "ids")
+        assert max(ids) < spec["offset"] + spec["count"], (where, max(ids))
         assert p["labels"] == labels, (where, "labels")
         assert p["position_ids"] == pos and p["seq_lens"] == lens, where
         assert p["tokens"] == len(ids) <= max_len, (where, len(ids))
@@ -131,19 +170,24 @@ def main():
     attrs = json.load(open(os.path.join(pack_dir, "manifest.json")))["attrs"]
     max_len = attrs["max_len"]
     assert attrs["labels"] == "assistant", attrs["labels"]
+    assert attrs["vocab_size"] == spec["offset"] + spec["count"], attrs["vocab_size"]
+    newline = attrs.get("label_newline", False)
     packs = rows_of(pack_dir)
     by = {}
     for p in packs:
         by.setdefault((p["step"], p["rank"]), []).append(p)
-    steps = expected_steps(stream, attrs)
-    assert attrs["steps"] == len(steps), (attrs["steps"], len(steps))
-    for step, positions in enumerate(steps):
-        for rank, want in enumerate(expected_ranks(positions, stream, attrs)):
+    if attrs["batching"]["mode"] == "best_fit":
+        plan = best_fit_plan(stream, attrs)
+    else:
+        plan = [expected_ranks(p, stream, attrs) for p in expected_steps(stream, attrs)]
+    assert attrs["steps"] == len(plan), (attrs["steps"], len(plan))
+    for step, per_rank in enumerate(plan):
+        for rank, want in enumerate(per_rank):
             ps = by.pop((step, rank), [])
             assert [p["pack"] for p in ps] == list(range(len(ps))), (step, rank)
             idx = [i for p in ps for i in p["sample_index"]]
             assert idx == want, (step, rank, idx, want)
-            check_packs(ps, stream, spec, tok, max_len)
+            check_packs(ps, stream, spec, tok, max_len, newline)
     assert not by, f"sequences of no expected (step, rank): {sorted(by)[:5]}"
     seen = [i for p in packs for i in p["sample_index"]]
     assert sorted(seen) == sorted(stream), "every stream sample packed once"

@@ -8,7 +8,16 @@
 SPEC: {"tokenizer": base tokenizer.json, "offset": N, "count": N,
        "system": str, "render_text": bool,
        "vision": {"patch_size", "merge_size", "min_pixels", "max_pixels"},
-       "sources": {id: {"image_root": dir | null, "frame_size": [h, w] | null}}}
+       "sources": {id: {"image_root": dir | null, "frame_size": [h, w] | null,
+                        "images": images dataset | absent}},
+       "processor": "hf" | absent}
+
+A source with `images` sizes its video frames by decoding each frame's
+JPEG from that dataset (`pipeline frames`) with Pillow. With `processor:
+"hf"` every image is counted by Hugging Face's own Qwen2-VL image
+processor (`transformers`, Qwen2VLImageProcessorPil with the spec's
+patch, merge and pixel limits, run on the real pixels: its
+image_grid_thw / merge^2), instead of the resize rule written out below.
 
 Prints `checked N samples, max |diff| 0`, per-source totals and a `means`
 JSON line (mean tokens over the distinct source rows seen, and their
@@ -16,6 +25,7 @@ number); exits 1 on any mismatch.
 """
 
 import glob
+import io
 import json
 import math
 import os
@@ -46,12 +56,49 @@ def image_tokens(h, w, v):
     return (h_bar // v["patch_size"]) * (w_bar // v["patch_size"]) // (v["merge_size"] ** 2)
 
 
-def observation_tokens(obs, src, v):
-    if obs["kind"] == "video_frame":
+_FRAMES = {}
+
+
+def stored_frame(images_dir, key):
+    """The decoded JPEG an `images` dataset holds under `key`."""
+    if images_dir not in _FRAMES:
+        frames = {}
+        for f in sorted(glob.glob(os.path.join(images_dir, "*.parquet"))):
+            for r in pq.read_table(f, columns=["key", "jpeg"]).to_pylist():
+                frames[r["key"]] = r["jpeg"]
+        _FRAMES[images_dir] = frames
+    return Image.open(io.BytesIO(_FRAMES[images_dir][key])).convert("RGB")
+
+
+_PROCESSORS = {}
+
+
+def hf_tokens(im, v):
+    from transformers.models.qwen2_vl import Qwen2VLImageProcessorPil
+
+    key = tuple(sorted(v.items()))
+    if key not in _PROCESSORS:
+        _PROCESSORS[key] = Qwen2VLImageProcessorPil(
+            patch_size=v["patch_size"],
+            merge_size=v["merge_size"],
+            size={"shortest_edge": v["min_pixels"], "longest_edge": v["max_pixels"]},
+        )
+    p = _PROCESSORS[key]
+    t, h, w = p(images=[im], return_tensors="np")["image_grid_thw"][0]
+    return int(t * h * w) // v["merge_size"] ** 2
+
+
+def observation_tokens(obs, src, v, processor=None):
+    if obs["kind"] == "video_frame" and src.get("images"):
+        im = stored_frame(src["images"], f"{obs['path']}#frame={obs['frame_index']}")
+    elif obs["kind"] == "video_frame":
         h, w = src["frame_size"]
+        im = Image.new("RGB", (w, h))
     else:
-        with Image.open(os.path.join(src["image_root"], obs["path"])) as im:
-            w, h = im.size
+        im = Image.open(os.path.join(src["image_root"], obs["path"])).convert("RGB")
+    if processor == "hf":
+        return hf_tokens(im, v)
+    w, h = im.size
     return image_tokens(h, w, v)
 
 
@@ -60,7 +107,7 @@ def vision(n):
 
 
 def render(row, spec, src):
-    pads = [observation_tokens(o, src, spec["vision"]) for o in row["observations"]]
+    pads = [observation_tokens(o, src, spec["vision"], spec.get("processor")) for o in row["observations"]]
     tags = sum(t["text"].count("<image>") for t in row["conversation"])
     lead = len(pads) - tags
     out = ""

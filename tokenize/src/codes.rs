@@ -222,7 +222,7 @@ impl<'a> CodesJob<'a> {
             Arc::new(UInt16Array::from(ids)),
             None,
         )
-        .map_err(|e| TokenizeError::InvalidInput(format!("codes column: {e}")))?;
+        .map_err(TokenizeError::arrow("the codes column"))?;
         let copy = |name: &str| -> Result<ArrayRef, TokenizeError> {
             block
                 .column_by_name(name)
@@ -244,7 +244,7 @@ impl<'a> CodesJob<'a> {
             copy("video")?,
         ];
         RecordBatch::try_new(self.schema.clone(), columns)
-            .map_err(|e| TokenizeError::InvalidInput(format!("code record batch: {e}")))
+            .map_err(TokenizeError::arrow("a code record batch"))
     }
 
     fn run_range(
@@ -274,9 +274,8 @@ impl<'a> CodesJob<'a> {
             let block = if pending.len() == 1 {
                 pending.pop().expect("one batch")
             } else {
-                arrow_select::concat::concat_batches(&chunk_schema, pending.iter()).map_err(
-                    |e| TokenizeError::InvalidInput(format!("concatenating chunks: {e}")),
-                )?
+                arrow_select::concat::concat_batches(&chunk_schema, pending.iter())
+                    .map_err(TokenizeError::arrow("a block of chunks"))?
             };
             pending.clear();
             let out = self.encode_block(&block, next_row)?;

@@ -211,7 +211,7 @@ impl<'a> DecodeJob<'a> {
                     Arc::new(Float32Array::from(v)),
                     None,
                 )
-                .map_err(|e| TokenizeError::InvalidInput(format!("decoded column: {e}")))?,
+                .map_err(TokenizeError::arrow("a decoded column"))?,
             ))
         };
         let mask_arr: ArrayRef = Arc::new(
@@ -221,7 +221,7 @@ impl<'a> DecodeJob<'a> {
                 Arc::new(BooleanArray::from(mask)),
                 None,
             )
-            .map_err(|e| TokenizeError::InvalidInput(format!("mask column: {e}")))?,
+            .map_err(TokenizeError::arrow("the mask column"))?,
         );
         let copied = self.copied_columns(start, end)?;
         let mut columns: Vec<ArrayRef> = copied;
@@ -229,7 +229,7 @@ impl<'a> DecodeJob<'a> {
         columns.push(f32_list(raw, h * s)?);
         columns.push(mask_arr);
         RecordBatch::try_new(self.schema.clone(), columns)
-            .map_err(|e| TokenizeError::InvalidInput(format!("decoded record batch: {e}")))
+            .map_err(TokenizeError::arrow("a decoded record batch"))
     }
 
     /// `chunk_row` .. `embodiment` of code rows `start..end`, as stored.
@@ -254,7 +254,7 @@ impl<'a> DecodeJob<'a> {
                     })
                     .collect::<Result<_, _>>()?;
                 arrow_select::concat::concat(&parts)
-                    .map_err(|e| TokenizeError::InvalidInput(format!("column `{name}`: {e}")))
+                    .map_err(TokenizeError::arrow(format!("column `{name}`")))
             })
             .collect()
     }

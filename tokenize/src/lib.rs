@@ -146,6 +146,14 @@ pub enum TokenizeError {
     InvalidCode { index: usize, reason: String },
     #[error("invalid input: {0}")]
     InvalidInput(String),
+    /// Arrow refused a column or batch this crate assembled (a bug here, not
+    /// bad input): what was being built, and Arrow's reason.
+    #[error("internal error building {what}: {source}")]
+    Arrow {
+        what: String,
+        #[source]
+        source: arrow_schema::ArrowError,
+    },
     #[error("candle error: {0}")]
     Candle(#[from] candle_core::Error),
     #[error("io error at {path}: {source}")]
@@ -171,6 +179,14 @@ pub enum TokenizeError {
     /// A record file or dataset that breaks its contract (`records`).
     #[error(transparent)]
     Records(#[from] records::RecordError),
+}
+
+impl TokenizeError {
+    /// `map_err` for an Arrow call assembling `what`.
+    pub(crate) fn arrow(what: impl Into<String>) -> impl FnOnce(arrow_schema::ArrowError) -> Self {
+        let what = what.into();
+        move |source| TokenizeError::Arrow { what, source }
+    }
 }
 
 pub use candle_core::Device;

@@ -42,8 +42,7 @@ pub(crate) fn plan(total: u64, rows_per_unit: u64, what: &str) -> Vec<UnitSpec> 
 
 /// The row range a planned unit carries.
 pub(crate) fn range_of(unit: &UnitSpec) -> Result<RowRange, UnitFailure> {
-    serde_json::from_value(unit.payload.clone())
-        .map_err(|e| UnitFailure::new(format!("bad unit payload: {e}")))
+    unit.payload_as()
 }
 
 /// The output of a unit that wrote `written` (`rows` rows).

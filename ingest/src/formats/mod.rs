@@ -6,5 +6,4 @@
 pub mod columns;
 pub mod example_proto;
 pub mod hdf5;
-pub mod ros;
 pub mod tfrecord;

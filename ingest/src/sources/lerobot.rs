@@ -17,6 +17,7 @@ use shards::InputFile;
 
 use crate::config::config_err;
 use crate::formats::columns::{column, push_f64, push_i64, push_matrix, string_lists, strings};
+use crate::sources::read_json;
 use crate::sources::SourceInfo;
 use crate::sources::{Episode, EpisodeRef, Source, VideoStream};
 use crate::{IngestError, SourceConfig};
@@ -50,12 +51,6 @@ pub struct LeRobot {
     meta_files: Vec<PathBuf>,
     /// Video references of the selected episodes whose file does not exist.
     missing_videos: Option<Value>,
-}
-
-fn read_json(path: &Path) -> Result<Value, IngestError> {
-    let text = std::fs::read(path).map_err(|e| IngestError::io(path, e))?;
-    serde_json::from_slice(&text)
-        .map_err(|e| IngestError::meta(path, format!("malformed JSON: {e}")))
 }
 
 /// Expand a LeRobot path template (`{episode_index:06d}`, `{video_key}`).

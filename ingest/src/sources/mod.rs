@@ -142,6 +142,14 @@ pub(crate) struct DataWidth<'a> {
 /// `.state`) has exactly as many entries as the data has values per frame,
 /// run by every source that knows its widths at open. The error names the
 /// config field and the input dimensions left without a slot.
+/// A metadata JSON file (`info.json`, `task_info/*.json`, calibration,
+/// RLDS `features.json`): unreadable and malformed name the file.
+pub(crate) fn read_json(path: &Path) -> Result<serde_json::Value, IngestError> {
+    let text = std::fs::read(path).map_err(|e| IngestError::io(path, e))?;
+    serde_json::from_slice(&text)
+        .map_err(|e| IngestError::meta(path, format!("malformed JSON: {e}")))
+}
+
 pub(crate) fn check_slot_width(
     cfg: &crate::SourceConfig,
     part: &str,

@@ -89,6 +89,7 @@ use shards::InputFile;
 use crate::config::config_err;
 use crate::formats::example_proto::{parse_example, parse_feature, MessageReader, Values};
 use crate::formats::tfrecord::{RecordError, RecordReader};
+use crate::sources::read_json;
 use crate::sources::SourceInfo;
 use crate::sources::{Episode, EpisodeRef, Source, VideoStream};
 use crate::{IngestError, SourceConfig};
@@ -254,12 +255,6 @@ fn shard_name(name: &str) -> Option<(&str, usize, usize)> {
     let (prefix, rest) = name.split_once(".tfrecord-")?;
     let (x, y) = rest.split_once("-of-")?;
     Some((prefix, x.parse().ok()?, y.parse().ok()?))
-}
-
-fn read_json(path: &Path) -> Result<Value, IngestError> {
-    let text = std::fs::read(path).map_err(|e| IngestError::io(path, e))?;
-    serde_json::from_slice(&text)
-        .map_err(|e| IngestError::meta(path, format!("malformed JSON: {e}")))
 }
 
 /// A reader that hashes everything read through it.

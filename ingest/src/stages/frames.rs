@@ -32,9 +32,9 @@ use serde_json::{json, Value};
 use shards::{InputFile, RecordKind, ShardLimits};
 
 use crate::formats::example_proto::{parse_example, Values};
-use crate::formats::ros::{self, Decoder};
 use crate::formats::tfrecord::RecordReader;
 use crate::IngestError;
+use recordings::{self as ros, Decoder};
 
 /// Bad references listed in the manifest (all are counted).
 const MAX_LISTED: usize = 100;
@@ -1105,8 +1105,7 @@ impl Job for FramesJob {
     }
 
     fn run_unit(&self, unit: &UnitSpec, ctx: &UnitContext) -> Result<UnitOutput, UnitFailure> {
-        let group: Vec<VideoFrames> = serde_json::from_value(unit.payload.clone())
-            .map_err(|e| UnitFailure::new(e.to_string()))?;
+        let group: Vec<VideoFrames> = unit.payload_as()?;
         let (mut rows, mut bad, mut inputs) = (Vec::new(), Vec::new(), Vec::new());
         let mut records = RecordIndex::default();
         for (k, v) in group.iter().enumerate() {
@@ -1130,13 +1129,11 @@ impl Job for FramesJob {
             unit.id,
             images_schema(),
             self.opts.shards.clone(),
-        )
-        .map_err(|e| UnitFailure::new(e.to_string()))?;
+        )?;
         for block in rows.chunks(256) {
-            w.write(&images_batch(block))
-                .map_err(|e| UnitFailure::new(e.to_string()))?;
+            w.write(&images_batch(block))?;
         }
-        let written = w.finish().map_err(|e| UnitFailure::new(e.to_string()))?;
+        let written = w.finish()?;
         let images = rows.len() as u64;
         let data = serde_json::to_value(UnitData {
             shards: written.clone(),

@@ -143,8 +143,7 @@ impl IngestPlan {
     }
 
     fn unit_episodes(&self, unit: &UnitSpec) -> Result<(usize, Vec<EpisodeRef>), UnitFailure> {
-        let p: UnitPayload = serde_json::from_value(unit.payload.clone())
-            .map_err(|e| UnitFailure::new(format!("bad unit payload: {e}")))?;
+        let p: UnitPayload = unit.payload_as()?;
         let src = self
             .sources
             .get(p.source)
@@ -253,8 +252,7 @@ impl Job for StatsJob<'_> {
         std::fs::create_dir_all(self.parts_dir())
             .map_err(|e| UnitFailure::new(format!("{}: {e}", self.parts_dir().display())))?;
         let rel = self.part_rel(unit.id);
-        shards::fsio::write_atomic(&self.plan.out.join(&rel), &bytes)
-            .map_err(|e| UnitFailure::new(e.to_string()))?;
+        shards::fsio::write_atomic(&self.plan.out.join(&rel), &bytes)?;
         Ok(UnitOutput {
             files: vec![OutputFile {
                 path: rel,
@@ -419,8 +417,7 @@ impl Job for QuantileJob<'_> {
         std::fs::create_dir_all(self.parts_dir())
             .map_err(|e| UnitFailure::new(format!("{}: {e}", self.parts_dir().display())))?;
         let rel = self.part_rel(unit.id);
-        shards::fsio::write_atomic(&self.plan.out.join(&rel), &bytes)
-            .map_err(|e| UnitFailure::new(e.to_string()))?;
+        shards::fsio::write_atomic(&self.plan.out.join(&rel), &bytes)?;
         Ok(UnitOutput {
             files: vec![OutputFile {
                 path: rel,
@@ -515,8 +512,7 @@ struct StartRange {
 impl ChunkPart {
     /// The part and its statistics unit's id.
     fn of(unit: &UnitSpec) -> Result<(ChunkPart, u32), UnitFailure> {
-        let p: ChunkPart = serde_json::from_value(unit.payload.clone())
-            .map_err(|e| UnitFailure::new(format!("bad unit payload: {e}")))?;
+        let p: ChunkPart = unit.payload_as()?;
         let stats_unit = p.stats_unit.unwrap_or(unit.id);
         Ok((p, stats_unit))
     }
@@ -642,9 +638,7 @@ impl ChunkJob<'_> {
             .units
             .get(id as usize)
             .filter(|u| u.id == id)
-            .ok_or_else(|| {
-                UnitFailure::new(format!("bad unit payload: no statistics unit {id}"))
-            })?;
+            .ok_or_else(|| UnitFailure::bad_payload(format!("no statistics unit {id}")))?;
         Ok((part, stats_unit))
     }
 }
@@ -707,8 +701,7 @@ impl Job for ChunkJob<'_> {
         }
         let schema = chunk_schema_with(cfg.chunk.horizon, table);
         let mut writer =
-            jobs::unit_shard_writer(&self.plan.out, unit.id, schema, cfg.shards.clone())
-                .map_err(|e| UnitFailure::new(e.to_string()))?;
+            jobs::unit_shard_writer(&self.plan.out, unit.id, schema, cfg.shards.clone())?;
         let block = cfg.shards.row_group_rows.max(1);
         let mut builder = ChunkBatchBuilder::with_table(cfg.chunk.horizon, table);
         let mut scratch = ChunkScratch::default();
@@ -759,13 +752,9 @@ impl Job for ChunkJob<'_> {
         .map_err(to_failure)?;
         if !builder.is_empty() {
             rows += builder.len() as u64;
-            writer
-                .write(&builder.finish())
-                .map_err(|e| UnitFailure::new(e.to_string()))?;
+            writer.write(&builder.finish())?;
         }
-        let written = writer
-            .finish()
-            .map_err(|e| UnitFailure::new(e.to_string()))?;
+        let written = writer.finish()?;
         let data = serde_json::to_value(ChunkUnitData {
             inputs,
             episodes: n_eps,

@@ -559,8 +559,7 @@ impl Job for VqaJob {
         Ok(self.units.clone())
     }
     fn run_unit(&self, unit: &UnitSpec, ctx: &UnitContext) -> Result<UnitOutput, UnitFailure> {
-        let p: UnitPayload = serde_json::from_value(unit.payload.clone())
-            .map_err(|e| UnitFailure::new(format!("bad unit payload: {e}")))?;
+        let p: UnitPayload = unit.payload_as()?;
         let f = self
             .cfg
             .files
@@ -627,7 +626,7 @@ impl Job for VqaJob {
         for b in &bad {
             tracing::warn!("skipped {b}");
         }
-        let shard_err = |e: shards::ShardError| UnitFailure::new(e.to_string());
+        let shard_err = UnitFailure::from;
         let mut writer =
             jobs::unit_shard_writer(&self.out, unit.id, vqa_schema(), self.cfg.shards.clone())
                 .map_err(shard_err)?;

@@ -10,6 +10,8 @@
 //!   per timestep and action dimension.
 //! * [`Pq`]: the classical transform code, PCA then product quantization,
 //!   in FACT's own shape (L tokens from K-entry codebooks).
+//! * [`GaussianReference`]: not a tokenizer; the Gaussian rate-distortion
+//!   function of the training spectrum, the yardstick at each bit budget.
 //!
 //! # Active slots
 //!
@@ -46,10 +48,12 @@ pub(crate) mod binning;
 mod eigen;
 pub(crate) mod fast;
 pub(crate) mod pq;
+mod rd;
 
 pub use binning::Binning;
 pub use fast::{Fast, FastConfig, FastDecode};
 pub use pq::{Deal, Pq, PqConfig};
+pub use rd::GaussianReference;
 
 use std::path::Path;
 

@@ -490,7 +490,7 @@ impl ActionTokenizer for Pq {
 }
 
 /// Every chunk's active values, [n, D] row-major.
-fn gather_all(layout: &Layout, train: &ChunkBatch) -> Vec<f64> {
+pub(super) fn gather_all(layout: &Layout, train: &ChunkBatch) -> Vec<f64> {
     let mut x = Vec::with_capacity(train.n * layout.values());
     let mut row = Vec::new();
     for b in 0..train.n {
@@ -500,7 +500,7 @@ fn gather_all(layout: &Layout, train: &ChunkBatch) -> Vec<f64> {
     x
 }
 
-fn column_mean(x: &[f64], d: usize) -> Vec<f64> {
+pub(super) fn column_mean(x: &[f64], d: usize) -> Vec<f64> {
     let n = x.len() / d;
     let mut mean = vec![0f64; d];
     for row in x.chunks_exact(d) {
@@ -515,7 +515,7 @@ fn column_mean(x: &[f64], d: usize) -> Vec<f64> {
 /// Sample covariance [d, d] of the rows of `x` about `mean`. Rows of the
 /// matrix are computed in tiles in parallel; each entry is one sum over the
 /// chunks in order.
-fn covariance(x: &[f64], mean: &[f64], d: usize) -> Vec<f64> {
+pub(super) fn covariance(x: &[f64], mean: &[f64], d: usize) -> Vec<f64> {
     const TILE: usize = 32;
     let n = x.len() / d;
     let centred: Vec<f64> = x

@@ -68,6 +68,18 @@ fn comparisons(report: &Report) -> Vec<String> {
             f.bits_per_chunk,
             g(f.error.mse_norm_mean)
         );
+        let rd = report
+            .gaussian_rd
+            .as_ref()
+            .and_then(|rd| rd.points.iter().find(|p| p.name == f.name));
+        if let Some(p) = rd {
+            let _ = write!(
+                s,
+                " ({:.2}x the Gaussian reference at these bits, {})",
+                f.error.mse_norm_mean / p.mse,
+                g(p.mse)
+            );
+        }
         if let Some(v) = report
             .results
             .iter()
@@ -228,6 +240,39 @@ pub fn render(report: &Report, timings: &Value, data_dir: &Path) -> String {
                 .map(|x| g(x.mse_norm_mean))
                 .unwrap_or_else(|| "n/a".into())
         );
+    }
+    if let Some(rd) = &report.gaussian_rd {
+        let _ = writeln!(
+            m,
+            "\n## Against the Gaussian rate-distortion reference\n\n\
+             The MSE per value an ideal code of the same bits per chunk reaches on Gaussian data \
+             with the covariance of the {} fitted training chunks ({} values per chunk; reverse \
+             water-filling over its spectrum). Gaussian data is the hardest for a given \
+             covariance, so real trajectories can be coded below it: a reference, not a floor.\n",
+            report.data.fit_chunks, rd.values
+        );
+        let _ = writeln!(
+            m,
+            "| tokenizer | bits/chunk | MSE norm (mean) | Gaussian D(R) at these bits | ratio |"
+        );
+        let _ = writeln!(m, "|---|---|---|---|---|");
+        for (r, p) in report.results.iter().zip(&rd.points) {
+            let ratio = r.error.mse_norm_mean / p.mse;
+            let _ = writeln!(
+                m,
+                "| {} ({}) | {:.0} | {} | {} | {} |",
+                r.family.label(),
+                r.name,
+                p.bits_per_chunk,
+                g(r.error.mse_norm_mean),
+                g(p.mse),
+                if ratio < 1000.0 {
+                    format!("{ratio:.2}")
+                } else {
+                    format!("{ratio:.2e}")
+                }
+            );
+        }
     }
     let cmp = comparisons(report);
     if !cmp.is_empty() {

@@ -49,7 +49,7 @@ pub use eval::{
 };
 pub use train_job::{model_dir, TrainJob, MODELS_DIR, TRAIN_JOB_KIND};
 
-use crate::baselines::{Binning, Fast, FastConfig, Pq};
+use crate::baselines::{Binning, Fast, FastConfig, GaussianReference, Pq};
 use crate::chunk_data::{strided_subset, ChunkDataset, OwnedChunks};
 use crate::{ActionTokenizer, Fact, ModelKind, TokenizeError, VqMse};
 
@@ -120,6 +120,48 @@ pub struct Report {
     pub results: Vec<VariantResult>,
     /// Variants of the config that could not be produced, with the reason.
     pub skipped: Vec<String>,
+    /// The Gaussian rate-distortion reference at each result's bits
+    /// (baselines::GaussianReference, from the chunks FAST and binning are
+    /// fitted on); None when they span several slot layouts.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub gaussian_rd: Option<GaussianRd>,
+}
+
+/// The reference of [`Report::gaussian_rd`]: per result, in result order.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct GaussianRd {
+    /// Values per chunk the spectrum is over (H x active slots).
+    pub values: usize,
+    pub points: Vec<RdPoint>,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct RdPoint {
+    pub name: String,
+    pub bits_per_chunk: f64,
+    /// MSE per value (normalized units) of the ideal Gaussian code at these bits.
+    pub mse: f64,
+}
+
+/// The reference for `results`, or why there is none (pushed to `skipped`).
+fn gaussian_rd(fit: &OwnedChunks, results: &[VariantResult]) -> Result<GaussianRd, String> {
+    let r = GaussianReference::fit(&fit.batch()).map_err(|e| {
+        format!(
+            "Gaussian rate-distortion reference: needs one slot layout in the fitted chunks ({e})"
+        )
+    })?;
+    let points = results
+        .iter()
+        .map(|v| RdPoint {
+            name: v.name.clone(),
+            bits_per_chunk: v.bits_per_chunk,
+            mse: r.mse_at(v.bits_per_chunk),
+        })
+        .collect();
+    Ok(GaussianRd {
+        values: r.values(),
+        points,
+    })
 }
 
 /// What `recon_report` did.
@@ -251,6 +293,9 @@ pub fn recon_report(
     let (results, timings) = score_variants(cfg, opts, &variants, &out, &scored, &failed_units)?;
     skipped.extend(results.iter().filter_map(|r| r.as_ref().err().cloned()));
     let results: Vec<VariantResult> = results.into_iter().filter_map(Result::ok).collect();
+    let gaussian_rd = gaussian_rd(&scored.fit, &results)
+        .map_err(|why| skipped.push(why))
+        .ok();
     let report = Report {
         format: REPORT_FORMAT.into(),
         version: REPORT_VERSION,
@@ -258,6 +303,7 @@ pub fn recon_report(
         data: scored.record(&data),
         results,
         skipped,
+        gaussian_rd,
     };
     let timings = json!({
         "threads": opts.workers.max(1),

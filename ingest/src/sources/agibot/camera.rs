@@ -25,6 +25,7 @@ use std::path::{Path, PathBuf};
 
 use serde_json::Value;
 
+use crate::sources::read_json;
 use crate::IngestError;
 
 /// The folders (relative to the dataset root) that may hold an episode's
@@ -153,11 +154,6 @@ impl Calibration {
         let yd = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y;
         Some([self.fx * xd + self.cx, self.fy * yd + self.cy])
     }
-}
-
-fn read_json(path: &Path) -> Result<Value, IngestError> {
-    let bytes = std::fs::read(path).map_err(|e| IngestError::io(path, e))?;
-    serde_json::from_slice(&bytes).map_err(|e| IngestError::meta(path, format!("not JSON: {e}")))
 }
 
 fn read_poses(path: &Path) -> Result<Vec<Pose>, IngestError> {

@@ -108,6 +108,7 @@ use serde_json::Value;
 use shards::InputFile;
 
 use crate::formats::hdf5::{episode_err, hash_file, shape_text, Matrix, H5};
+use crate::sources::read_json;
 use crate::sources::SourceInfo;
 use crate::sources::{add_count, Episode, EpisodeRef, ReadCounts, Segment, Source, VideoStream};
 use crate::{IngestError, SourceConfig};
@@ -151,12 +152,6 @@ pub struct Agibot {
     meta: BTreeMap<i64, EpMeta>,
     refs: Vec<EpisodeRef>,
     meta_files: Vec<PathBuf>,
-}
-
-fn read_json(path: &Path) -> Result<Value, IngestError> {
-    let text = std::fs::read(path).map_err(|e| IngestError::io(path, e))?;
-    serde_json::from_slice(&text)
-        .map_err(|e| IngestError::meta(path, format!("malformed JSON: {e}")))
 }
 
 fn entries(name: &str, what: &str, table: &[KeySlots]) -> Result<Vec<Entry>, IngestError> {

@@ -19,13 +19,13 @@ use std::path::{Path, PathBuf};
 use serde_json::Value as Json;
 use shards::InputFile;
 
-use crate::formats::ros::decoder::{Decoder, DefinitionSource};
-use crate::formats::ros::projection::{Fields, Projection, Scratch};
-use crate::formats::ros::{self, RosError, Value};
 use crate::sources::{RecordedFrame, SourceInfo, VideoStream};
 use crate::transform::resample::{self, Grid, Signal};
 use crate::{Episode, EpisodeRef, IngestError, Source, SourceConfig};
 use options::{BagOptions, Clock, TopicMap, DEFAULT_MAX_GAP};
+use recordings::decoder::{Decoder, DefinitionSource};
+use recordings::projection::{Fields, Projection, Scratch};
+use recordings::{self as ros, RosError, Value};
 
 /// Segments per recording (the episode index reserves three digits).
 pub const MAX_SEGMENTS: usize = 1000;
@@ -791,9 +791,7 @@ fn extract(
 
 #[cfg(feature = "python")]
 fn typestore(distro: &str) -> Result<Box<dyn DefinitionSource + Send + Sync>, IngestError> {
-    Ok(Box::new(
-        crate::formats::ros::python::RosbagsTypestore::new(distro)?,
-    ))
+    Ok(Box::new(recordings::python::RosbagsTypestore::new(distro)?))
 }
 
 #[cfg(not(feature = "python"))]

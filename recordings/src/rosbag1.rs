@@ -783,9 +783,9 @@ impl BagFile for Ros1Bag {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::formats::ros::msgdef;
-    use crate::formats::ros::ros1ser::{self, Ros1Decoder};
-    use crate::formats::ros::Decoder;
+    use crate::msgdef;
+    use crate::ros1ser::{self, Ros1Decoder};
+    use crate::Decoder;
 
     fn bag_path(name: &str) -> PathBuf {
         Path::new(env!("CARGO_MANIFEST_DIR"))
@@ -984,7 +984,7 @@ mod tests {
         assert_eq!(n, 10_598);
     }
 
-    use crate::formats::ros::Value;
+    use crate::Value;
 
     #[test]
     fn duck_dunk_custom_messages_decode() {

@@ -239,9 +239,10 @@ impl RosError {
         }
     }
 
-    /// The unit-failure form: file, record (topic and message), reason.
-    pub fn to_failure(&self) -> jobs::UnitFailure {
-        let (path, record, reason) = match self {
+    /// The error as (file, record within it: topic and message, or byte
+    /// offset; reason), the three parts a job's unit failure reports.
+    pub fn parts(&self) -> (&Path, Option<String>, String) {
+        match self {
             RosError::Io { path, source } => (path, None, source.to_string()),
             RosError::Container {
                 path,
@@ -269,11 +270,6 @@ impl RosError {
                 reason.clone(),
             ),
             RosError::Unsupported { path, reason } => (path, None, reason.clone()),
-        };
-        jobs::UnitFailure {
-            file: Some(path.display().to_string()),
-            record,
-            reason,
         }
     }
 }

@@ -479,7 +479,7 @@ fn decode_joint_state(data: &[u8]) -> Option<Value> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::formats::ros::msgdef;
+    use crate::msgdef;
 
     const JOINT_STATE: &str = "Header header\nstring[] name\nfloat64[] position\n\
         float64[] velocity\nfloat64[] effort\n\

@@ -252,7 +252,7 @@ fn f64s(r: &mut Reader<'_>, what: &str) -> Result<Value, String> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::formats::ros::cdr;
+    use crate::cdr;
 
     /// A small CDR writer for generating messages of the standard types.
     struct W(Vec<u8>);

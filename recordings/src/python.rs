@@ -25,7 +25,7 @@ use super::{DefinitionSource, RosError};
 
 /// The canonical renderer shared with the oracle test's script, so the
 /// in-process and subprocess paths cannot drift apart.
-const DUMP_PY: &str = include_str!("../../../../tests/python/rosbags_dump.py");
+const DUMP_PY: &str = include_str!("../../tests/python/rosbags_dump.py");
 
 /// Where the project venv is looked for, in order: the variables a shell
 /// that sourced `scripts/env.sh` (or activated a venv) has, then the venv

@@ -1,4 +1,4 @@
-// Shared by ingest/build.rs and the root build.rs (see their docs).
+// Shared by recordings/build.rs, ingest/build.rs and the root build.rs (see their docs).
 
 use std::path::{Path, PathBuf};
 use std::process::Command;

@@ -214,6 +214,17 @@ impl<'a> PackJob<'a> {
         Ok(packs)
     }
 
+    /// The slot of stream position `p`, its stream step's slots computed
+    /// once while consecutive positions fall in it.
+    fn slot_at(&self, p: u64, cached: &mut Option<(u64, Vec<crate::Slot>)>) -> crate::Slot {
+        let b = self.mixer.global_batch();
+        let step = p / b;
+        if cached.as_ref().is_none_or(|c| c.0 != step) {
+            *cached = Some((step, self.mixer.step_slots(step)));
+        }
+        cached.as_ref().expect("cached").1[(p % b) as usize]
+    }
+
     /// The slots of stream positions `lo..hi`, split over the ranks: the
     /// stream's slot ranges per step, or, with a token budget, each sample
     /// to the rank with the fewest tokens so far (ties to the lower rank).
@@ -222,13 +233,9 @@ impl<'a> PackJob<'a> {
         let mut ranks = vec![Vec::new(); w];
         let mut load = vec![0u64; w];
         let b = self.mixer.global_batch();
-        let mut cached: Option<(u64, Vec<crate::Slot>)> = None;
+        let mut cached = None;
         for p in lo..hi {
-            let step = p / b;
-            if cached.as_ref().is_none_or(|c| c.0 != step) {
-                cached = Some((step, self.mixer.step_slots(step)));
-            }
-            let at = cached.as_ref().expect("cached").1[(p % b) as usize];
+            let at = self.slot_at(p, &mut cached);
             let r = match self.pack.tokens_per_step {
                 None => (p % b) as usize / (b as usize / w),
                 Some(_) => (0..w).min_by_key(|&r| (load[r], r)).expect("w >= 1"),
@@ -248,6 +255,7 @@ impl<'a> PackJob<'a> {
         )?;
         let mut images = self.images();
         let mut d = UnitData::default();
+        let mut cached = None;
         for step in start..end {
             let parts = match &self.plan {
                 StepPlan::Ranges(starts) => {
@@ -256,8 +264,8 @@ impl<'a> PackJob<'a> {
                 }
                 StepPlan::Fit(steps) => steps[step as usize]
                     .iter()
-                    .map(|rank| rank.iter().map(|&p| self.mixer.slot(p)).collect())
-                    .collect::<Result<_, _>>()?,
+                    .map(|rank| rank.iter().map(|&p| self.slot_at(p, &mut cached)).collect())
+                    .collect(),
             };
             let mut rows = Vec::new();
             for (rank, part) in parts.iter().enumerate() {

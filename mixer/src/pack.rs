@@ -518,3 +518,63 @@ pub fn write_packed(
     let dir = out.join(records::JOBS_DIR).join(PACK_JOB_DIR);
     Ok(jobs::run(&job, &dir, exec, run)?)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::stream::tests::fake;
+
+    /// Two sources of 4-token and 1-token samples, equal weights, batches
+    /// of 4: the stream's token counts are 4, 1, 4, 1, ... (the layout puts
+    /// a's m-th sample before b's at equal keys).
+    fn mixer() -> Mixer {
+        let text = "global_batch = 4\n[[sources]]\nid = \"a\"\npath = \"a\"\n[[sources]]\nid = \"b\"\npath = \"b\"\n\
+                    [[stage]]\nid = 1\nsteps = 2\n[[stage.sources]]\nsource = \"a\"\nweight = 1\n[[stage.sources]]\nsource = \"b\"\nweight = 1\n";
+        let cfg = MixConfig::from_toml(text, Path::new("t.toml"), Path::new(".")).unwrap();
+        Mixer::with_sources(&cfg, 1, vec![fake("a", 4, 4), fake("b", 4, 1)]).unwrap()
+    }
+
+    fn pack(world_size: u64, max_len: u64, lookahead: u64) -> PackConfig {
+        PackConfig {
+            max_len,
+            world_size,
+            labels: LabelRule::Assistant,
+            label_newline: false,
+            tokens_per_step: None,
+            fit: FitRule::Best,
+            lookahead,
+        }
+    }
+
+    #[test]
+    fn best_fit_plans_are_the_hand_computed_ones() {
+        let m = mixer();
+        let tokens: Vec<u64> = (0..8)
+            .map(|p| m.sample(m.slot(p).unwrap()).body.tokens)
+            .collect();
+        assert_eq!(tokens, [4, 1, 4, 1, 4, 1, 4, 1]);
+        // One rank of 6, window 3. Step 0: 0 (room 2), 1 (room 1), 2 waits,
+        // 3 (room 0) joins and fits, 4 and 5 wait. Step 1 starts with the
+        // oldest, 2 (room 2), 4 waits, 5 (1), 6 waits, 7 (0). Then 4, then 6.
+        let plan = best_fit_steps(&m, &pack(1, 6, 3)).unwrap();
+        assert_eq!(
+            plan,
+            vec![
+                vec![vec![0, 1, 3]],
+                vec![vec![2, 5, 7]],
+                vec![vec![4]],
+                vec![vec![6]]
+            ]
+        );
+        // Two ranks of 5, window 2: equal room goes to the lower rank, then
+        // the least room that holds a sample.
+        let plan = best_fit_steps(&m, &pack(2, 5, 2)).unwrap();
+        assert_eq!(
+            plan,
+            vec![vec![vec![0, 1], vec![2, 3]], vec![vec![4, 5], vec![6, 7]]]
+        );
+        // A sample longer than a sequence is refused, naming it.
+        let e = best_fit_steps(&m, &pack(1, 3, 2)).unwrap_err();
+        assert!(e.to_string().contains("4 tokens"), "{e}");
+    }
+}

@@ -603,12 +603,13 @@ fn open_counter(cfg: &MixConfig) -> Result<Option<Arc<VlmCounter>>, MixError> {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use crate::source::SampleBody;
     use shards::RecordKind;
 
-    fn fake(id: &str, n: usize, tokens: u64) -> Arc<LoadedSource> {
+    /// A loaded source of `n` samples of `tokens` tokens each.
+    pub(crate) fn fake(id: &str, n: usize, tokens: u64) -> Arc<LoadedSource> {
         Arc::new(LoadedSource {
             id: id.into(),
             path: std::path::PathBuf::from(id),

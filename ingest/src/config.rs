@@ -33,6 +33,71 @@ pub struct IngestConfig {
     pub units: UnitConfig,
     #[serde(default)]
     pub shards: ShardLimits,
+    /// Episodes left out before the statistics (each listed, with its
+    /// reason, in the dataset's `attrs.dropped_episodes`).
+    #[serde(default, skip_serializing_if = "FilterConfig::is_empty")]
+    pub filter: FilterConfig,
+}
+
+/// `[filter]`: rules decided from each episode's metadata, so a dropped
+/// episode is never read and never enters the statistics.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FilterConfig {
+    /// Episodes with fewer frames are dropped (`too short`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub min_frames: Option<u64>,
+    /// `"<source name>/<episode index>"` entries to drop (`excluded`).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub exclude: Vec<String>,
+}
+
+impl FilterConfig {
+    pub fn is_empty(&self) -> bool {
+        self.min_frames.is_none() && self.exclude.is_empty()
+    }
+
+    /// Why episode `index` (of `frames` frames) of source `source` is
+    /// dropped, if it is.
+    pub fn reason(&self, source: &str, index: i64, frames: u64) -> Option<String> {
+        if self
+            .exclude
+            .iter()
+            .any(|e| *e == format!("{source}/{index}"))
+        {
+            return Some("excluded (filter.exclude)".into());
+        }
+        match self.min_frames {
+            Some(m) if frames < m => Some(format!(
+                "too short: {frames} frames, filter.min_frames is {m}"
+            )),
+            _ => None,
+        }
+    }
+
+    fn validate(&self, sources: &[SourceConfig]) -> Result<(), IngestError> {
+        if self.min_frames == Some(0) {
+            return Err(config_err(
+                "filter.min_frames",
+                "must be >= 1 (or left out)",
+            ));
+        }
+        for (i, e) in self.exclude.iter().enumerate() {
+            let ok = e.rsplit_once('/').is_some_and(|(name, idx)| {
+                sources.iter().any(|s| s.name == name) && idx.parse::<i64>().is_ok()
+            });
+            if !ok {
+                return Err(config_err(
+                    format!("filter.exclude[{i}]"),
+                    format!(
+                        "{e:?} is not \"<source name>/<episode index>\" of a configured source ({})",
+                        sources.iter().map(|s| s.name.as_str()).collect::<Vec<_>>().join(", ")
+                    ),
+                ));
+            }
+        }
+        Ok(())
+    }
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -283,6 +348,7 @@ impl IngestConfig {
             }
             s.validate(i)?;
         }
+        self.filter.validate(&self.sources)?;
         self.validate_layout()
     }
 

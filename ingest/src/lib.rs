@@ -29,8 +29,8 @@ pub mod validate;
 
 pub use config::{
     ActionSource, AgibotOptions, AlohaOptions, AlohaVariant, BagOptions, ChunkConfig, Clock,
-    ColumnMap, IngestConfig, KeySlots, MissingVideos, QuatOrder, SlotMap, SourceConfig, SourceKind,
-    TopicMap, UnitConfig,
+    ColumnMap, FilterConfig, IngestConfig, KeySlots, MissingVideos, QuatOrder, SlotMap,
+    SourceConfig, SourceKind, TopicMap, UnitConfig,
 };
 /// The contracts of what ingest writes (`records`): the chunk schema and
 /// `stats.json`.

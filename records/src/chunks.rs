@@ -99,6 +99,10 @@ pub struct ChunkAttrs {
     pub episodes: u64,
     #[serde(default)]
     pub frames: u64,
+    /// Episodes the ingest config's `[filter]` left out, each
+    /// `{source, episode, frames, reason}` (absent when none were).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub dropped_episodes: Vec<Value>,
     #[serde(default)]
     pub failed_units: Value,
 }

@@ -60,6 +60,8 @@ pub struct IngestPlan {
     /// source maps a slot only v2 has).
     table: SlotTable,
     units: Vec<UnitSpec>,
+    /// Episodes `[filter]` left out: `{source, episode, frames, reason}`.
+    dropped: Vec<Value>,
 }
 
 impl IngestPlan {
@@ -87,6 +89,7 @@ impl IngestPlan {
         // Group consecutive episodes of a source into units of about
         // frames_per_unit frames; never split an episode.
         let mut units = Vec::new();
+        let mut dropped = Vec::new();
         for (si, src) in sources.iter().enumerate() {
             let mut group: Vec<&EpisodeRef> = Vec::new();
             let mut frames = 0u64;
@@ -110,6 +113,10 @@ impl IngestPlan {
                     *frames = 0;
                 };
             for e in src.episodes() {
+                if let Some(reason) = cfg.filter.reason(src.name(), e.index, e.frames) {
+                    dropped.push(json!({"source": src.name(), "episode": e.index, "frames": e.frames, "reason": reason}));
+                    continue;
+                }
                 if !group.is_empty() && frames + e.frames > cfg.units.frames_per_unit {
                     flush(&mut group, &mut frames, &mut units);
                 }
@@ -126,7 +133,22 @@ impl IngestPlan {
             state_slots,
             table,
             units,
+            dropped,
         })
+    }
+
+    /// A pass's job config with the `[filter]` it planned under (absent
+    /// without one, so configs without a filter keep their hash).
+    fn with_filter(&self, mut config: Value) -> Value {
+        if !self.cfg.filter.is_empty() {
+            config["filter"] = json!(self.cfg.filter);
+        }
+        config
+    }
+
+    /// Episodes `[filter]` left out, with the reason.
+    pub fn dropped(&self) -> &[Value] {
+        &self.dropped
     }
 
     /// The slot table the dataset is written with.
@@ -200,11 +222,11 @@ impl Job for StatsJob<'_> {
         "ingest.stats"
     }
     fn config(&self) -> Value {
-        json!({
+        self.plan.with_filter(json!({
             "sources": self.plan.cfg.sources,
             "units": self.plan.cfg.units,
             "slot_table": self.plan.table.tag(),
-        })
+        }))
     }
     fn output_root(&self) -> PathBuf {
         self.plan.out.clone()
@@ -377,12 +399,12 @@ impl Job for QuantileJob<'_> {
         "ingest.quantiles"
     }
     fn config(&self) -> Value {
-        json!({
+        self.plan.with_filter(json!({
             "sources": self.plan.cfg.sources,
             "units": self.plan.cfg.units,
             "slot_table": self.plan.table.tag(),
             "pass1_xxh3": self.pass1_xxh3,
-        })
+        }))
     }
     fn output_root(&self) -> PathBuf {
         self.plan.out.clone()
@@ -649,7 +671,7 @@ impl Job for ChunkJob<'_> {
     }
     fn config(&self) -> Value {
         let c = &self.plan.cfg;
-        json!({
+        self.plan.with_filter(json!({
             "sources": c.sources,
             "chunk": c.chunk,
             "units": c.units,
@@ -657,7 +679,7 @@ impl Job for ChunkJob<'_> {
             "stats_xxh3": self.stats_xxh3,
             "slot_table": self.plan.table.tag(),
             "schema": shards::schema_fingerprint(&chunk_schema_with(c.chunk.horizon, self.plan.table)),
-        })
+        }))
     }
     fn output_root(&self) -> PathBuf {
         self.plan.out.clone()
@@ -824,6 +846,9 @@ impl Job for ChunkJob<'_> {
         attr(&mut m, "sources", Value::Array(sources));
         attr(&mut m, "episodes", json!(episodes));
         attr(&mut m, "frames", json!(frames));
+        if !self.plan.dropped.is_empty() {
+            attr(&mut m, "dropped_episodes", json!(self.plan.dropped));
+        }
         attr(&mut m, "failed_units", jobs::failed_units_attr(failed));
         m.provenance = jobs::provenance(&self.config(), inputs.into_values().collect());
         m.store(&self.plan.out)?;

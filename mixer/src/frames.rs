@@ -103,3 +103,36 @@ impl FrameSizes {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn sizes(entries: &[(&str, (u64, u64))]) -> FrameSizes {
+        FrameSizes {
+            sizes: entries.iter().map(|(k, hw)| (k.to_string(), *hw)).collect(),
+            path: PathBuf::from("frames"),
+        }
+    }
+
+    #[test]
+    fn declared_sizes_must_be_the_stored_ones() {
+        let f = sizes(&[("v.mp4#frame=0", (336, 448)), ("v.mp4#frame=9", (336, 448))]);
+        let e = f.check_declared([480, 640]).unwrap_err();
+        assert!(e.contains("640x480") && e.contains("448x336"), "{e}");
+        assert!(f.check_declared([336, 448]).is_ok());
+        assert_eq!(f.get("v.mp4#frame=9").unwrap(), (336, 448));
+        let e = f.get("v.mp4#frame=3").unwrap_err();
+        assert!(
+            e.contains("v.mp4#frame=3") && e.contains("pipeline frames"),
+            "{e}"
+        );
+        let mixed = sizes(&[
+            ("a#frame=0", (336, 448)),
+            ("b#frame=0", (120, 160)),
+            ("c#frame=0", (480, 640)),
+        ]);
+        let e = mixed.check_declared([480, 640]).unwrap_err();
+        assert!(e.contains("and 1 other sizes"), "{e}");
+    }
+}

@@ -465,3 +465,33 @@ pub fn render_actions(ids: &[u32], offset: u64) -> String {
         .map(|&i| crate::vocab::action_token(i as u64 - offset))
         .collect()
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn image_paths_with_a_frame_suffix_are_video_frames() {
+        let o = image_observation("videos/chunk-000/cam/episode_000001.mp4#frame=12");
+        assert_eq!(
+            (o.kind, o.path.as_str(), o.frame_index),
+            (
+                "video_frame",
+                "videos/chunk-000/cam/episode_000001.mp4",
+                Some(12)
+            )
+        );
+        let o = image_observation("images/coco/0001.jpg");
+        assert_eq!(
+            (o.kind, o.path.as_str(), o.frame_index),
+            ("image", "images/coco/0001.jpg", None)
+        );
+        // A suffix that is not a frame number is part of the file name.
+        let o = image_observation("odd#frame=x.png");
+        assert_eq!((o.kind, o.path.as_str()), ("image", "odd#frame=x.png"));
+        assert_eq!(
+            render_actions(&[151_669, 151_671], 151_669),
+            "<act_0><act_2>"
+        );
+    }
+}

@@ -118,3 +118,29 @@ pub fn export_action_vocab(
         count,
     })
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn qwen3() -> std::path::PathBuf {
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("../assets/tokenizers/qwen3/tokenizer.json")
+    }
+
+    #[test]
+    fn action_tokens_go_right_after_the_base_vocabulary() {
+        // assets/tokenizers/qwen3/README.md: added tokens end at 151668.
+        let t = with_action_tokens(&qwen3(), 151_669, 4096).unwrap();
+        assert_eq!(t.token_to_id("<act_0>"), Some(151_669));
+        assert_eq!(t.token_to_id("<act_4095>"), Some(151_669 + 4095));
+        assert_eq!(first_free_id(&t), 151_669 + 4096);
+        let e = with_action_tokens(&qwen3(), 151_665, 16)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("<tool_response>") && e.contains("151669"), "{e}");
+        let e = with_action_tokens(&qwen3(), 151_670, 16)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("151669..151670 unassigned"), "{e}");
+    }
+}

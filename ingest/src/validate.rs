@@ -118,7 +118,12 @@ pub fn validate(cfg: &IngestConfig) -> Result<ValidateReport, IngestError> {
         let src = open_source(sc)?;
         let mut v = SourceChecks::new(src.as_ref(), cfg.chunk.horizon);
         v.read_all(src.as_ref(), &sc.path);
-        let (summary, found) = v.finish(src.as_ref(), format!("{:?}", sc.kind).to_lowercase());
+        // The `type =` spelling of the config.
+        let kind = serde_json::to_value(sc.kind)
+            .ok()
+            .and_then(|k| k.as_str().map(String::from))
+            .unwrap_or_default();
+        let (summary, found) = v.finish(src.as_ref(), kind);
         sources.push(summary);
         findings.extend(found);
     }
@@ -637,14 +642,18 @@ fn locate(f: &Finding) -> String {
         (Some(e), None) => parts.push(format!("episode {e}")),
         _ => {}
     }
-    let mut msg = f.message.clone();
-    if !f.episodes.is_empty() {
-        let shown: Vec<String> = f.episodes.iter().take(10).map(|e| e.to_string()).collect();
-        let more = if f.episodes.len() > 10 { ", ..." } else { "" };
-        msg.push_str(&format!(" (episodes {}{more})", shown.join(", ")));
-    }
-    parts.push(msg);
+    parts.push(format!("{}{}", f.message, episode_list(&f.episodes, 10)));
     parts.join(": ")
+}
+
+/// " (episodes 0, 3, ...)" showing at most `max`; "" for none.
+fn episode_list(episodes: &[i64], max: usize) -> String {
+    if episodes.is_empty() {
+        return String::new();
+    }
+    let shown: Vec<String> = episodes.iter().take(max).map(|e| e.to_string()).collect();
+    let more = if episodes.len() > max { ", ..." } else { "" };
+    format!(" (episodes {}{more})", shown.join(", "))
 }
 
 /// The Markdown report: the sources, then a table of the findings.
@@ -676,15 +685,11 @@ pub fn markdown(r: &ValidateReport) -> String {
         if let Some(fr) = f.frame {
             at.push(format!("frame {fr}"));
         }
-        let mut msg = f.message.replace('|', "\\|");
-        if !f.episodes.is_empty() {
-            let shown: Vec<String> = f.episodes.iter().take(20).map(|e| e.to_string()).collect();
-            msg.push_str(&format!(
-                " (episodes {}{})",
-                shown.join(", "),
-                if f.episodes.len() > 20 { ", ..." } else { "" }
-            ));
-        }
+        let msg = format!(
+            "{}{}",
+            f.message.replace('|', "\\|"),
+            episode_list(&f.episodes, 20)
+        );
         s.push_str(&format!(
             "| {:?} | {} | {} | {} |\n",
             f.severity,

@@ -168,7 +168,7 @@ impl<'a> ImageTokens<'a> {
 
     pub fn of(&mut self, o: &Observation) -> Result<u64, String> {
         if let (Some(f), "video_frame") = (self.frames, o.kind) {
-            let key = format!("{}#frame={}", o.path, o.frame_index.unwrap_or(0));
+            let key = records::frame_key(&o.path, o.frame_index.unwrap_or(0));
             let (h, w) = f.get(&key)?;
             return self
                 .rule
@@ -358,16 +358,14 @@ fn vqa_samples(c: &Batch, tokens: &TokenConfig, out: &mut Vec<SampleBody>) -> Re
 /// A vqa image path; `<video>#frame=<N>` (embodied templates) is a frame
 /// of a video file.
 fn image_observation(path: &str) -> Observation {
-    if let Some((file, frame)) = path.rsplit_once("#frame=") {
-        if let Ok(f) = frame.parse::<i64>() {
-            return Observation {
-                kind: "video_frame",
-                camera: None,
-                path: file.to_string(),
-                frame_index: Some(f),
-                timestamp: None,
-            };
-        }
+    if let Some((file, f)) = records::split_frame_key(path) {
+        return Observation {
+            kind: "video_frame",
+            camera: None,
+            path: file.to_string(),
+            frame_index: Some(f),
+            timestamp: None,
+        };
     }
     Observation {
         kind: "image",

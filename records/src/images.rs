@@ -17,6 +17,19 @@ use shards::RecordKind;
 use crate::dataset::{DatasetRef, KindAttrs};
 use crate::RecordError;
 
+/// The reference of frame `frame` of the video at `path`: an `images`
+/// row's `key`, and what vqa images and stream observations point at.
+pub fn frame_key(path: &str, frame: i64) -> String {
+    format!("{path}#frame={frame}")
+}
+
+/// The video path and frame number of a [`frame_key`]; `None` for a
+/// reference without a `#frame=<integer>` suffix (an image file).
+pub fn split_frame_key(key: &str) -> Option<(&str, i64)> {
+    let (path, frame) = key.rsplit_once("#frame=")?;
+    Some((path, frame.parse().ok()?))
+}
+
 /// The `images` schema.
 pub fn images_schema() -> SchemaRef {
     Arc::new(Schema::new(vec![
@@ -106,4 +119,25 @@ pub fn images_batch(rows: &[ImageRecord]) -> RecordBatch {
         Arc::new(xxh3.finish()),
     ];
     RecordBatch::try_new(images_schema(), cols).expect("columns match the schema")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn frame_keys_round_trip_and_image_paths_are_not_frames() {
+        assert_eq!(frame_key("videos/a.mp4", 12), "videos/a.mp4#frame=12");
+        assert_eq!(
+            split_frame_key("videos/a.mp4#frame=12"),
+            Some(("videos/a.mp4", 12))
+        );
+        // The last suffix counts (a recording's `<bag>#/<topic>#frame=N`).
+        assert_eq!(
+            split_frame_key("r.bag#/cam#frame=3"),
+            Some(("r.bag#/cam", 3))
+        );
+        assert_eq!(split_frame_key("images/0001.jpg"), None);
+        assert_eq!(split_frame_key("odd#frame=x.png"), None);
+    }
 }

@@ -36,7 +36,9 @@ pub use codes::{code_schema, read_code_rows, CodeAttrs, CodeColumns, CodeRows};
 pub use dataset::{DatasetRef, FileRef, KindAttrs, Opened};
 pub use decoded::{decoded_schema, DecodedAttrs};
 pub use error::{ColumnError, RecordError};
-pub use images::{images_batch, images_schema, ImageRecord, ImagesAttrs};
+pub use images::{
+    frame_key, images_batch, images_schema, split_frame_key, ImageRecord, ImagesAttrs,
+};
 pub use mixed::{mixed_batch, mixed_schema, MixAttrs, MixedRow, Observation, SampleBody};
 pub use packed::{packed_batch, packed_schema, PackAttrs, PackedRow};
 pub use slots::SlotTable;

@@ -164,7 +164,7 @@ pub fn make_embodied_vqa(
         let images = |c: &ChunkInfo| -> Vec<String> {
             c.frames
                 .iter()
-                .map(|(p, f)| format!("{p}#frame={f}"))
+                .map(|(p, f)| records::frame_key(p, *f))
                 .collect()
         };
         let prompt = |c: &ChunkInfo, q: &str| {

@@ -221,7 +221,7 @@ impl FramesJob {
                 for (frame, got) in v.frames.iter().zip(decoded) {
                     match got {
                         Ok(d) => rows.push(ImageRecord {
-                            key: format!("{name}#frame={frame}"),
+                            key: records::frame_key(&name, *frame),
                             file: v.file.clone(),
                             frame_index: *frame,
                             timestamp: d.time,
@@ -332,7 +332,7 @@ fn chunk_refs(dir: &Path, only: Option<&str>) -> Result<(Vec<String>, u64, Strin
             refs.extend(
                 c.video
                     .row(i)
-                    .map(|v| format!("{}#frame={}", v.path, v.frame_index)),
+                    .map(|v| records::frame_key(v.path, v.frame_index)),
             );
         }
     }
@@ -361,8 +361,7 @@ fn chunk_refs(dir: &Path, only: Option<&str>) -> Result<(Vec<String>, u64, Strin
 /// TFRecord record (`<file>#<record>#<feature>`, RLDS); `None` for what
 /// this stage does not decode.
 fn locate(r: &str) -> Option<(String, Option<String>, i64)> {
-    let (loc, n) = r.rsplit_once("#frame=")?;
-    let n = n.parse::<i64>().ok().filter(|&n| n >= 0)?;
+    let (loc, n) = records::split_frame_key(r).filter(|&(_, n)| n >= 0)?;
     match loc.split_once('#') {
         None => Some((loc.to_string(), None, n)),
         Some((file, inner)) if inner.starts_with('/') || record_feature(inner).is_some() => {

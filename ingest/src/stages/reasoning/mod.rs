@@ -156,7 +156,7 @@ impl Episode<'_> {
             Some(name) => c.cameras.iter().position(|n| n == name)?,
             None => 0,
         };
-        c.frames.get(k).map(|(p, f)| format!("{p}#frame={f}"))
+        c.frames.get(k).map(|(p, f)| records::frame_key(p, *f))
     }
 }
 

@@ -132,10 +132,15 @@ mod tests {
             split_frame_key("videos/a.mp4#frame=12"),
             Some(("videos/a.mp4", 12))
         );
-        // The last suffix counts (a recording's `<bag>#/<topic>#frame=N`).
+        // A recording's `<bag>#/<topic>#frame=N`; only the last suffix is
+        // the frame, whatever the path holds.
         assert_eq!(
             split_frame_key("r.bag#/cam#frame=3"),
             Some(("r.bag#/cam", 3))
+        );
+        assert_eq!(
+            split_frame_key("d#frame=1/v.mp4#frame=3"),
+            Some(("d#frame=1/v.mp4", 3))
         );
         assert_eq!(split_frame_key("images/0001.jpg"), None);
         assert_eq!(split_frame_key("odd#frame=x.png"), None);

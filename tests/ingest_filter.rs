@@ -101,3 +101,105 @@ fn filtered_episodes_are_listed_and_never_ingested() {
     assert_eq!(o.status.code(), Some(1));
     assert!(text(&o).contains("filter.exclude[0]"), "{}", text(&o));
 }
+
+/// Runs `tests/python/quality_reference.py` with `args`; its stdout.
+fn quality_reference(args: &[&str]) -> String {
+    let o = std::process::Command::new(python())
+        .arg(repo().join("tests/python/quality_reference.py"))
+        .args(args)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", text(&o));
+    String::from_utf8_lossy(&o.stdout).trim().to_string()
+}
+
+#[test]
+fn data_rules_drop_exactly_what_the_raw_data_shows() {
+    let t = tempfile::tempdir().unwrap();
+    let root = t.path().join("g1-damaged");
+    quality_reference(&["make", g1().to_str().unwrap(), root.to_str().unwrap(), "8"]);
+    let cfg = g1_config(t.path(), &root, 8, 1000);
+    let mut toml_text = std::fs::read_to_string(&cfg).unwrap();
+    toml_text.push_str(
+        "\n[filter]\nmax_idle_fraction = 0.5\ndrop_non_finite = true\ndrop_gaps = true\n\
+         drop_duplicates = true\n\n[quality]\nidle_tolerance = 0.001\n",
+    );
+    std::fs::write(&cfg, toml_text).unwrap();
+    let out = t.path().join("out");
+    let o = ingest(&cfg, &out, &["--workers", "2"]);
+    assert!(o.status.success(), "{}", text(&o));
+
+    // numpy's reading of the same files: every measure, and the drops.
+    let quality = out.join(records::QUALITY_FILE);
+    let expected = quality_reference(&[
+        "check",
+        root.to_str().unwrap(),
+        quality.to_str().unwrap(),
+        "0.001",
+        "1.5",
+        "0.5",
+    ]);
+    let expected: Vec<(i64, String)> = serde_json::from_str(&expected).unwrap();
+    let rules: Vec<(i64, &str)> = expected.iter().map(|(e, r)| (*e, r.as_str())).collect();
+    assert_eq!(
+        rules,
+        [
+            (2, "non-finite"),
+            (3, "gaps"),
+            (4, "idle"),
+            (5, "duplicate of g1/1")
+        ]
+    );
+    let d = records::ChunkAttrs::open(&out).unwrap();
+    let listed: Vec<i64> = d
+        .attrs
+        .dropped_episodes
+        .iter()
+        .map(|v| v["episode"].as_i64().unwrap())
+        .collect();
+    assert_eq!(listed, [2, 3, 4, 5]);
+    let q = d.attrs.quality.as_ref().expect("attrs.quality");
+    let (_, xxh3) = shards::fsio::file_xxh3(&quality).unwrap();
+    assert_eq!(
+        (q.file.as_str(), q.xxh3.as_str()),
+        ("quality.json", xxh3.as_str())
+    );
+
+    // The chunks and the statistics hold the other four episodes only.
+    let jsonl = std::fs::read_to_string(root.join("meta/episodes.jsonl")).unwrap();
+    let kept_frames: u64 = jsonl
+        .lines()
+        .filter_map(|l| {
+            let v: serde_json::Value = serde_json::from_str(l).unwrap();
+            let e = v["episode_index"].as_i64().unwrap();
+            (!listed.contains(&e)).then(|| v["length"].as_u64().unwrap())
+        })
+        .sum();
+    assert_eq!((d.attrs.episodes, d.attrs.frames), (4, kept_frames));
+    let stats = records::StatsFile::load(&out.join(records::STATS_FILE)).unwrap();
+    let e = stats.embodiments.values().next().unwrap();
+    assert_eq!(e.action[0].stats.count, kept_frames);
+
+    // Without drop_non_finite the NaN episode fails its unit, as before;
+    // the quality record still names it.
+    let strict = t.path().join("strict.toml");
+    let text_strict = std::fs::read_to_string(&cfg)
+        .unwrap()
+        .replace("drop_non_finite = true\n", "");
+    std::fs::write(&strict, text_strict).unwrap();
+    let out2 = t.path().join("out-strict");
+    let o = ingest(&strict, &out2, &[]);
+    assert_eq!(o.status.code(), Some(2), "{}", text(&o));
+    assert!(
+        text(&o).contains("action dimension 4 is NaN"),
+        "{}",
+        text(&o)
+    );
+    let qf = records::QualityFile::load(&out2.join(records::QUALITY_FILE)).unwrap();
+    let nan = qf.episodes.iter().find(|e| e.episode == 2).unwrap();
+    assert_eq!(
+        nan.non_finite.as_deref(),
+        Some("action dimension 4 is NaN at frame 10")
+    );
+    assert!(nan.dropped.is_none());
+}

@@ -37,10 +37,80 @@ pub struct IngestConfig {
     /// reason, in the dataset's `attrs.dropped_episodes`).
     #[serde(default, skip_serializing_if = "FilterConfig::is_empty")]
     pub filter: FilterConfig,
+    /// `[quality]`: write the per-episode quality record (`quality.json`),
+    /// measured as here. A `[filter]` rule that needs the data writes it
+    /// too, with these settings or their defaults.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub quality: Option<QualityConfig>,
 }
 
-/// `[filter]`: rules decided from each episode's metadata, so a dropped
-/// episode is never read and never enters the statistics.
+impl IngestConfig {
+    /// The quality measurement to run before the statistics, if the
+    /// config asks for the record or filters on it.
+    pub fn quality_pass(&self) -> Option<QualityConfig> {
+        match &self.quality {
+            Some(q) => Some(q.clone()),
+            None if self.filter.needs_data() => Some(QualityConfig::default()),
+            None => None,
+        }
+    }
+}
+
+/// How episodes are measured for `quality.json` (raw units).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct QualityConfig {
+    /// A step is idle when no action dimension changes by more than this
+    /// (raw action units per step).
+    #[serde(default = "default_idle_tolerance")]
+    pub idle_tolerance: f64,
+    /// A step longer than this many control periods is a gap.
+    #[serde(default = "default_gap_factor")]
+    pub gap_factor: f64,
+}
+
+fn default_idle_tolerance() -> f64 {
+    1e-3
+}
+fn default_gap_factor() -> f64 {
+    1.5
+}
+
+impl Default for QualityConfig {
+    fn default() -> Self {
+        QualityConfig {
+            idle_tolerance: default_idle_tolerance(),
+            gap_factor: default_gap_factor(),
+        }
+    }
+}
+
+impl QualityConfig {
+    fn validate(&self) -> Result<(), IngestError> {
+        if !(self.idle_tolerance >= 0.0 && self.idle_tolerance.is_finite()) {
+            return Err(config_err(
+                "quality.idle_tolerance",
+                format!("must be a finite number >= 0, got {}", self.idle_tolerance),
+            ));
+        }
+        if !(self.gap_factor > 1.0 && self.gap_factor.is_finite()) {
+            return Err(config_err(
+                "quality.gap_factor",
+                format!(
+                    "must be a finite number > 1 (periods), got {}",
+                    self.gap_factor
+                ),
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// `[filter]`: episodes left out before the statistics. `min_frames` and
+/// `exclude` are decided from the metadata, so such an episode is never
+/// read; the other rules from the episode's data, measured by the quality
+/// pass (`quality.json`) that runs before the statistics. Either way a
+/// dropped episode enters neither the chunks nor `stats.json`.
 #[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct FilterConfig {
@@ -50,11 +120,36 @@ pub struct FilterConfig {
     /// `"<source name>/<episode index>"` entries to drop (`excluded`).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub exclude: Vec<String>,
+    /// Episodes idle in a larger share of their steps are dropped.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub max_idle_fraction: Option<f64>,
+    /// Drop episodes holding a NaN or Inf (without it they fail their unit).
+    #[serde(default, skip_serializing_if = "is_false")]
+    pub drop_non_finite: bool,
+    /// Drop episodes with a step longer than `quality.gap_factor` periods.
+    #[serde(default, skip_serializing_if = "is_false")]
+    pub drop_gaps: bool,
+    /// Drop an episode whose values equal an earlier one's (by
+    /// `content_xxh3`; the first in plan order is kept).
+    #[serde(default, skip_serializing_if = "is_false")]
+    pub drop_duplicates: bool,
+}
+
+fn is_false(b: &bool) -> bool {
+    !*b
 }
 
 impl FilterConfig {
     pub fn is_empty(&self) -> bool {
-        self.min_frames.is_none() && self.exclude.is_empty()
+        self.min_frames.is_none() && self.exclude.is_empty() && !self.needs_data()
+    }
+
+    /// Whether a rule needs the episodes read (the quality pass).
+    pub fn needs_data(&self) -> bool {
+        self.max_idle_fraction.is_some()
+            || self.drop_non_finite
+            || self.drop_gaps
+            || self.drop_duplicates
     }
 
     /// Why episode `index` (of `frames` frames) of source `source` is
@@ -80,6 +175,12 @@ impl FilterConfig {
             return Err(config_err(
                 "filter.min_frames",
                 "must be >= 1 (or left out)",
+            ));
+        }
+        if let Some(f) = self.max_idle_fraction.filter(|f| !(0.0..=1.0).contains(f)) {
+            return Err(config_err(
+                "filter.max_idle_fraction",
+                format!("must be a share between 0 and 1, got {f}"),
             ));
         }
         for (i, e) in self.exclude.iter().enumerate() {
@@ -349,6 +450,9 @@ impl IngestConfig {
             s.validate(i)?;
         }
         self.filter.validate(&self.sources)?;
+        if let Some(q) = &self.quality {
+            q.validate()?;
+        }
         self.validate_layout()
     }
 

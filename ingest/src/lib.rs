@@ -10,7 +10,8 @@
 //!   its own options and their validation; a [`Source`] lists episodes from
 //!   metadata and reads them as validated episodes in raw units.
 //! * [`transform`]: what is shared after reading — resampling of recordings,
-//!   the statistics accumulators, chunking into unified slots.
+//!   the statistics accumulators, chunking into unified slots, the
+//!   per-episode quality measures.
 //! * [`stages`]: the jobs — ingest (statistics, quantiles, chunks), VQA
 //!   ingest and the embodied template VQA generator.
 //!
@@ -29,8 +30,8 @@ pub mod validate;
 
 pub use config::{
     ActionSource, AgibotOptions, AlohaOptions, AlohaVariant, BagOptions, ChunkConfig, Clock,
-    ColumnMap, FilterConfig, IngestConfig, KeySlots, MissingVideos, QuatOrder, SlotMap,
-    SourceConfig, SourceKind, TopicMap, UnitConfig,
+    ColumnMap, FilterConfig, IngestConfig, KeySlots, MissingVideos, QualityConfig, QuatOrder,
+    SlotMap, SourceConfig, SourceKind, TopicMap, UnitConfig,
 };
 /// The contracts of what ingest writes (`records`): the chunk schema and
 /// `stats.json`.

@@ -23,22 +23,35 @@
 //!   (lerobot-doctor's rule; warning).
 //! * `clipped`: more than 5% of a moving dimension's frames sit exactly at
 //!   its minimum or its maximum (saturation, or a gripper's end stops;
-//!   info).
+//!   info; a warning above half the frames, where lerobot-doctor warns).
 //! * `jumps`: a step larger than half the dimension's whole range (warning).
+//! * `outliers`: values more than 10 standard deviations from the
+//!   dimension's mean over the dataset (lerobot-doctor's rule; warning,
+//!   listing the episodes).
+//! * `frozen`: the whole action row repeats for 5% of an episode or more in
+//!   one run (lerobot-doctor's rule; warning).
 //! * `duplicates`: episodes whose first and last 10 action frames and length
 //!   agree to 1e-6 (lerobot-doctor's fingerprint; warning).
 //! * `shift`: a dimension whose mean over the last quarter of the episodes
 //!   is more than 3 standard deviations of the first quarter away from the
 //!   first quarter's mean (lerobot-doctor's rule; warning).
+//! * `metadata`: a total the metadata declares (`meta/info.json`'s
+//!   `total_episodes`, `total_frames`) that its episode list contradicts
+//!   (error).
 //! * `videos`: an episode's video file that is not there (error, one
 //!   finding per camera listing the episodes; frames stored inside the
-//!   episode's own file, as RLDS and HDF5 store them, are read with it).
+//!   episode's own file, as RLDS and HDF5 store them, are read with it);
+//!   each existing file probed with ffmpeg: a container that does not
+//!   open, or a first or last shown frame that does not decode (error),
+//!   fewer frames than the episodes show (error), a frame count more than
+//!   2 off the episodes' frames or a rate more than 1 fps off the
+//!   dataset's (warnings, lerobot-doctor's rules).
 //!
 //! Everything is accumulated per episode (sums, extremes, counts), so
 //! memory is one episode plus a few numbers per episode and dimension.
 
 use std::collections::BTreeMap;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use serde::Serialize;
 
@@ -110,14 +123,37 @@ impl ValidateReport {
     }
 }
 
+/// How `validate` runs.
+#[derive(Debug, Clone, Default)]
+pub struct ValidateOptions {
+    /// The ffmpeg that probes video files (none: videos are checked for
+    /// existence only, and an info finding says so).
+    pub ffmpeg: Option<PathBuf>,
+    pub decode: VideoDecode,
+}
+
+/// How much of each existing video file is decoded.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub enum VideoDecode {
+    /// Header and packet count only.
+    None,
+    /// Also the first and the last frame the episodes show.
+    #[default]
+    Sample,
+    /// Every frame (about a second per minute of 640x480 AV1).
+    All,
+}
+
 /// Checks every source of `cfg`, reading each episode once.
-pub fn validate(cfg: &IngestConfig) -> Result<ValidateReport, IngestError> {
+pub fn validate(cfg: &IngestConfig, opts: &ValidateOptions) -> Result<ValidateReport, IngestError> {
     let mut sources = Vec::new();
     let mut findings = Vec::new();
     for sc in &cfg.sources {
         let src = open_source(sc)?;
         let mut v = SourceChecks::new(src.as_ref(), cfg.chunk.horizon);
+        v.declared(src.as_ref());
         v.read_all(src.as_ref(), &sc.path);
+        v.probe_videos(&sc.path, opts);
         // The `type =` spelling of the config.
         let kind = serde_json::to_value(sc.kind)
             .ok()
@@ -162,6 +198,8 @@ struct DimStats {
 struct EpisodeFacts {
     index: i64,
     frames: usize,
+    /// Longest run of steps whose whole action row repeats the previous one.
+    frozen_run: usize,
     fields: [Vec<DimStats>; 2],
     fingerprint: Vec<f64>,
 }
@@ -174,6 +212,23 @@ struct SourceChecks {
     episodes: Vec<EpisodeFacts>,
     findings: Vec<Finding>,
     missing_videos: BTreeMap<String, Vec<i64>>,
+    /// Existing video files, by path under the source root.
+    video_files: BTreeMap<String, VideoUse>,
+}
+
+/// What the episodes read from one video file.
+#[derive(Debug, Default)]
+struct VideoUse {
+    camera: String,
+    fps: f64,
+    episodes: Vec<i64>,
+    /// Frames of those episodes, summed (lerobot-doctor's expectation).
+    frames: u64,
+    /// One past the last frame any of them shows, and which episode.
+    end: u64,
+    end_episode: i64,
+    /// The file time of the first frame of the first episode.
+    first_time: f64,
 }
 
 const FIELDS: [&str; 2] = ["action", "state"];
@@ -188,6 +243,25 @@ impl SourceChecks {
             episodes: Vec::new(),
             findings: Vec::new(),
             missing_videos: BTreeMap::new(),
+            video_files: BTreeMap::new(),
+        }
+    }
+
+    /// The metadata's declared totals against what it lists.
+    fn declared(&mut self, src: &dyn Source) {
+        for c in src.declared_counts() {
+            if c.declared != c.counted {
+                let mut f = self.finding(
+                    Severity::Error,
+                    "metadata",
+                    format!(
+                        "{} is {}, but {} counts {}",
+                        c.key, c.declared, c.counted_from, c.counted
+                    ),
+                );
+                f.file = Some(c.file);
+                self.findings.push(f);
+            }
         }
     }
 
@@ -263,6 +337,17 @@ impl SourceChecks {
                     .entry(v.camera.clone())
                     .or_default()
                     .push(ep.index);
+            } else if is_file && v.recorded.is_empty() {
+                let u = self.video_files.entry(v.path.clone()).or_default();
+                if u.episodes.is_empty() {
+                    (u.camera, u.fps, u.first_time) = (v.camera.clone(), v.fps, v.time_offset);
+                }
+                u.episodes.push(ep.index);
+                u.frames += n as u64;
+                let end = (v.time_offset * v.fps).round() as u64 + n as u64;
+                if end > u.end {
+                    (u.end, u.end_episode) = (end, ep.index);
+                }
             }
         }
         let fields = [
@@ -281,6 +366,7 @@ impl SourceChecks {
         self.episodes.push(EpisodeFacts {
             index: ep.index,
             frames: n,
+            frozen_run: frozen_run(&ep.action, ep.action_dim),
             fields,
             fingerprint,
         });
@@ -336,6 +422,7 @@ impl SourceChecks {
                 self.dimension(field, d, &format!("{name}[{d}]"));
             }
         }
+        self.frozen();
         self.duplicates();
         self.videos();
         let summary = SourceSummary {
@@ -457,8 +544,10 @@ impl SourceChecks {
             .sum();
         for (what, v, at) in [("minimum", min, at_min), ("maximum", max, at_max)] {
             if at as f64 > 0.05 * frames as f64 {
+                // lerobot-doctor warns from half the frames on.
+                let half = at as f64 > 0.5 * frames as f64;
                 f(
-                    Severity::Info,
+                    if half { Severity::Warning } else { Severity::Info },
                     "clipped",
                     format!(
                         "{:.1}% of the frames of {label} sit exactly at its {what} {v}: saturation or an end stop",
@@ -487,6 +576,29 @@ impl SourceChecks {
                 jumps.iter().map(|j| j.0).collect(),
             );
         }
+        let n = frames as f64;
+        let mean = stats.iter().map(|s| s.sum).sum::<f64>() / n;
+        let sd = (stats.iter().map(|s| s.sumsq).sum::<f64>() / n - mean * mean)
+            .max(0.0)
+            .sqrt();
+        let outliers: Vec<i64> = eps
+            .iter()
+            .zip(&stats)
+            .filter(|(_, s)| sd > 0.0 && (s.max - mean).abs().max((s.min - mean).abs()) > 10.0 * sd)
+            .map(|(e, _)| e.index)
+            .collect();
+        if !outliers.is_empty() {
+            f(
+                Severity::Warning,
+                "outliers",
+                format!(
+                    "{label} has values more than 10 standard deviations ({:.4}) from its mean {mean:.4} in {} episode(s)",
+                    10.0 * sd,
+                    outliers.len()
+                ),
+                outliers,
+            );
+        }
         if let Some((shift, first_mean, last_mean)) = quarter_shift(eps, &stats) {
             if shift > 3.0 {
                 f(
@@ -500,6 +612,30 @@ impl SourceChecks {
             }
         }
         self.findings.extend(out);
+    }
+
+    /// Episodes where the whole action row repeats for at least 5% of the
+    /// episode in one run (lerobot-doctor's rule): a controller that hung.
+    fn frozen(&mut self) {
+        let frozen: Vec<(i64, f64)> = self
+            .episodes
+            .iter()
+            .map(|e| (e.index, e.frozen_run as f64 / e.frames.max(1) as f64))
+            .filter(|(_, share)| *share >= 0.05)
+            .collect();
+        if let Some(&(ep, share)) = frozen.iter().max_by(|a, b| a.1.total_cmp(&b.1)) {
+            let mut f = self.finding(
+                Severity::Warning,
+                "frozen",
+                format!(
+                    "{} episode(s) repeat the same action row for at least 5% of their steps in one run; the longest, {:.0}% of episode {ep}",
+                    frozen.len(),
+                    100.0 * share
+                ),
+            );
+            f.episodes = frozen.iter().map(|x| x.0).collect();
+            self.findings.push(f);
+        }
     }
 
     fn duplicates(&mut self) {
@@ -530,6 +666,92 @@ impl SourceChecks {
         }
     }
 
+    /// Each existing video file: its header and packet count, and a decode
+    /// of the first and the last frame the episodes show.
+    fn probe_videos(&mut self, root: &Path, opts: &ValidateOptions) {
+        let files = std::mem::take(&mut self.video_files);
+        if files.is_empty() {
+            return;
+        }
+        let Some(ffmpeg) = opts.ffmpeg.as_deref() else {
+            let f = self.finding(
+                Severity::Info,
+                "videos",
+                format!(
+                    "{} video file(s) not probed: no ffmpeg (--ffmpeg or PIPELINE_FFMPEG)",
+                    files.len()
+                ),
+            );
+            self.findings.push(f);
+            return;
+        };
+        for (rel, u) in &files {
+            let found = self.probe_one(ffmpeg, &root.join(rel), u, opts.decode);
+            for (severity, message) in found {
+                let mut f = self.finding(severity, "videos", format!("{}: {message}", u.camera));
+                f.file = Some(rel.clone());
+                f.episodes = u.episodes.clone();
+                self.findings.push(f);
+            }
+        }
+    }
+
+    fn probe_one(
+        &self,
+        ffmpeg: &Path,
+        path: &Path,
+        u: &VideoUse,
+        decode: VideoDecode,
+    ) -> Vec<(Severity, String)> {
+        use crate::formats::video;
+        let p = match video::probe(ffmpeg, path) {
+            Ok(p) => p,
+            Err(e) => return vec![(Severity::Error, format!("unreadable: {e}"))],
+        };
+        let mut out = Vec::new();
+        let last = (u.end.max(1) - 1) as f64 / u.fps.max(1e-9);
+        let decoded = match decode {
+            VideoDecode::None => Ok(()),
+            VideoDecode::Sample => [u.first_time, last].into_iter().try_for_each(|t| {
+                video::decodes_at(ffmpeg, path, t)
+                    .map_err(|e| format!("the frame at {t:.3} s does not decode: {e}"))
+            }),
+            VideoDecode::All => video::decodes_all(ffmpeg, path)
+                .map_err(|e| format!("does not decode to the end: {e}")),
+        };
+        if let Err(e) = decoded {
+            out.push((Severity::Error, e));
+        }
+        if p.frames < u.end {
+            out.push((
+                Severity::Error,
+                format!(
+                    "has {} frames, but episode {} shows frames up to {}",
+                    p.frames,
+                    u.end_episode,
+                    u.end - 1
+                ),
+            ));
+        } else if p.frames.abs_diff(u.frames) > 2 {
+            out.push((
+                Severity::Warning,
+                format!(
+                    "has {} frames, {} from its {} episode(s)",
+                    p.frames,
+                    u.frames,
+                    u.episodes.len()
+                ),
+            ));
+        }
+        if p.fps > 0.0 && (p.fps - u.fps).abs() > 1.0 {
+            out.push((
+                Severity::Warning,
+                format!("is {} fps, the dataset {} fps", p.fps, u.fps),
+            ));
+        }
+        out
+    }
+
     fn videos(&mut self) {
         let missing = std::mem::take(&mut self.missing_videos);
         for (camera, eps) in missing {
@@ -542,6 +764,21 @@ impl SourceChecks {
             self.findings.push(f);
         }
     }
+}
+
+/// The longest run of consecutive frames equal to the frame before, whole
+/// rows compared.
+fn frozen_run(data: &[f32], dim: usize) -> usize {
+    if dim == 0 {
+        return 0;
+    }
+    let rows: Vec<&[f32]> = data.chunks(dim).collect();
+    let (mut best, mut run) = (0, 0);
+    for w in rows.windows(2) {
+        run = if w[0] == w[1] { run + 1 } else { 0 };
+        best = best.max(run);
+    }
+    best
 }
 
 /// Per-dimension facts of a [frames x dim] field.
@@ -717,5 +954,8 @@ mod tests {
         assert!((s[0].unchanged - 2.0 / 3.0).abs() < 1e-12);
         assert_eq!((s[0].max_step, s[0].max_step_frame), (3.0, 3));
         assert_eq!((s[1].sum, s[1].sumsq, s[1].unchanged), (10.0, 30.0, 0.0));
+        // Rows 1 and 2 equal row 0, row 3 differs, row 4 equals row 3.
+        let rows = [1.0f32, 2.0, 1.0, 2.0, 1.0, 2.0, 5.0, 2.0, 5.0, 2.0];
+        assert_eq!(frozen_run(&rows, 2), 2);
     }
 }

@@ -92,6 +92,10 @@ pub struct ChunkAttrs {
     pub slot_names: Vec<String>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub stats: Option<FileRef>,
+    /// The per-episode quality record (`quality.json`), when the ingest
+    /// config asked for it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub quality: Option<FileRef>,
     /// One description per source (FORMAT.md lists the keys).
     #[serde(default)]
     pub sources: Vec<Value>,

@@ -24,6 +24,7 @@ pub mod images;
 pub mod mixed;
 pub mod packed;
 pub mod perm;
+pub mod quality;
 pub mod slots;
 pub mod stats;
 pub mod vqa;
@@ -41,6 +42,7 @@ pub use images::{
 };
 pub use mixed::{mixed_batch, mixed_schema, MixAttrs, MixedRow, Observation, SampleBody};
 pub use packed::{packed_batch, packed_schema, PackAttrs, PackedRow};
+pub use quality::{EpisodeQuality, QualityFile, QUALITY_FILE};
 pub use slots::SlotTable;
 pub use stats::{Field, Normalizer, StatsFile, STATS_FILE};
 pub use vqa::{vqa_schema, ImageRow, VqaAttrs, VqaBatchBuilder, VqaColumns, VqaRow};

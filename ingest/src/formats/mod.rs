@@ -7,3 +7,4 @@ pub mod columns;
 pub mod example_proto;
 pub mod hdf5;
 pub mod tfrecord;
+pub mod video;

@@ -51,6 +51,8 @@ pub struct LeRobot {
     meta_files: Vec<PathBuf>,
     /// Video references of the selected episodes whose file does not exist.
     missing_videos: Option<Value>,
+    /// `meta/info.json`'s totals against the episode metadata.
+    declared: Vec<super::DeclaredCount>,
 }
 
 /// Expand a LeRobot path template (`{episode_index:06d}`, `{video_key}`).
@@ -278,6 +280,7 @@ impl LeRobot {
         let selected: Vec<i64> = refs.iter().map(|r| r.index).collect();
         let missing_videos =
             check_videos(cfg, &info_path, video_path.as_deref(), &selected, &meta)?;
+        let declared = declared_totals(&info, &info_path, root, &meta);
         Ok(LeRobot {
             cfg: cfg.clone(),
             version,
@@ -291,6 +294,7 @@ impl LeRobot {
             refs,
             meta_files,
             missing_videos,
+            declared,
         })
     }
 
@@ -711,7 +715,41 @@ impl LeRobot {
     }
 }
 
+/// `total_episodes` and `total_frames` of `meta/info.json` beside what the
+/// episode metadata lists (every episode, not only the selected ones).
+fn declared_totals(
+    info: &Value,
+    info_path: &Path,
+    root: &Path,
+    meta: &BTreeMap<i64, EpisodeMeta>,
+) -> Vec<super::DeclaredCount> {
+    let file = info_path
+        .strip_prefix(root)
+        .unwrap_or(info_path)
+        .display()
+        .to_string();
+    let listed = [
+        ("total_episodes", meta.len() as u64),
+        ("total_frames", meta.values().map(|m| m.length).sum()),
+    ];
+    listed
+        .into_iter()
+        .filter_map(|(key, counted)| {
+            Some(super::DeclaredCount {
+                file: file.clone(),
+                key: key.to_string(),
+                declared: info.get(key)?.as_u64()?,
+                counted,
+                counted_from: "the episode metadata".into(),
+            })
+        })
+        .collect()
+}
+
 impl Source for LeRobot {
+    fn declared_counts(&self) -> Vec<super::DeclaredCount> {
+        self.declared.clone()
+    }
     fn info(&self) -> SourceInfo<'_> {
         SourceInfo {
             cfg: &self.cfg,

@@ -9,6 +9,7 @@ pub mod agibot;
 pub mod aloha;
 pub mod bag;
 pub mod lerobot;
+pub mod probe;
 pub mod rlds;
 
 use std::collections::BTreeMap;
@@ -78,6 +79,19 @@ impl VideoStream {
             timestamp,
         }
     }
+}
+
+/// A total a dataset's metadata declares (`meta/info.json`'s
+/// `total_frames`) and what its own listing counts.
+#[derive(Debug, Clone, PartialEq)]
+pub struct DeclaredCount {
+    /// Relative to the source root.
+    pub file: String,
+    pub key: String,
+    pub declared: u64,
+    pub counted: u64,
+    /// Where `counted` comes from (`the episode metadata`).
+    pub counted_from: String,
 }
 
 /// A language-annotated sub-task span (inclusive start, exclusive end frame).
@@ -274,15 +288,9 @@ impl Episode {
                 ));
             }
         }
-        for (what, data, dim) in [
-            ("action", &self.action, self.action_dim),
-            ("state", &self.state, self.state_dim),
-        ] {
-            if let Some(pos) = data.iter().position(|v| !v.is_finite()) {
-                return Err(bad(
-                    Some(pos / dim),
-                    format!("{what} dimension {} is {}", pos % dim, data[pos]),
-                ));
+        if !NON_FINITE_ALLOWED.get() {
+            if let Some((frame, reason)) = self.first_non_finite() {
+                return Err(bad(Some(frame), reason));
             }
         }
         if self.frame_instruction.len() != n
@@ -297,6 +305,44 @@ impl Episode {
             ));
         }
         Ok(())
+    }
+}
+
+thread_local! {
+    static NON_FINITE_ALLOWED: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
+}
+
+/// Runs `f` with [`Episode::validate`] letting NaN and Inf values through
+/// on this thread, so the quality pass can measure (and `[filter]` drop)
+/// an episode that every other read rejects. Every other check still
+/// applies; outside `f`, and on other threads, values must be finite.
+pub(crate) fn allowing_non_finite<T>(f: impl FnOnce() -> T) -> T {
+    struct Reset(bool);
+    impl Drop for Reset {
+        fn drop(&mut self) {
+            NON_FINITE_ALLOWED.set(self.0);
+        }
+    }
+    let _reset = Reset(NON_FINITE_ALLOWED.replace(true));
+    f()
+}
+
+impl Episode {
+    /// The first NaN or Inf of the action, then of the state: its frame and
+    /// `"<field> dimension <d> is <value>"`.
+    pub fn first_non_finite(&self) -> Option<(usize, String)> {
+        [
+            ("action", &self.action, self.action_dim),
+            ("state", &self.state, self.state_dim),
+        ]
+        .into_iter()
+        .find_map(|(what, data, dim)| {
+            let pos = data.iter().position(|v| !v.is_finite())?;
+            Some((
+                pos / dim,
+                format!("{what} dimension {} is {}", pos % dim, data[pos]),
+            ))
+        })
     }
 }
 
@@ -363,6 +409,11 @@ pub trait Source: Send + Sync {
     }
     /// Format facts recorded in the dataset manifest (version, root, names).
     fn describe(&self) -> serde_json::Value;
+    /// Totals the metadata declares beside what it lists, for
+    /// `pipeline validate` (none for formats without such totals).
+    fn declared_counts(&self) -> Vec<DeclaredCount> {
+        Vec::new()
+    }
     /// Metadata files the source was opened from, for provenance.
     fn meta_inputs(&self) -> Result<Vec<InputFile>, IngestError>;
     /// Every selected episode, sorted by index.

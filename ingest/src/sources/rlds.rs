@@ -413,6 +413,14 @@ struct Features {
 
 impl Features {
     fn resolve(cfg: &SourceConfig, feat_path: &Path) -> Result<Features, IngestError> {
+        let f = Features::read(cfg, feat_path)?;
+        f.check_widths(cfg, feat_path)?;
+        Ok(f)
+    }
+
+    /// The configured columns found in `features.json`, widths not yet
+    /// checked against the slot maps.
+    fn read(cfg: &SourceConfig, feat_path: &Path) -> Result<Features, IngestError> {
         let features = read_json(feat_path)?;
         let mut specs = Vec::new();
         walk_features(&features, "", false, &mut specs)
@@ -449,30 +457,6 @@ impl Features {
             None => 0,
         };
         let instruction = instruction(cfg, &specs, feat_path)?;
-        super::check_slot_width(
-            cfg,
-            "action",
-            &cfg.slots.action,
-            &super::DataWidth {
-                dim: action_dim,
-                what: action.key.clone(),
-                place: format!(" ({})", feat_path.display()),
-                names: &[],
-            },
-        )?;
-        if let Some(s) = state.as_ref().filter(|_| state_dim > 0) {
-            super::check_slot_width(
-                cfg,
-                "state",
-                cfg.slots.state.as_ref().unwrap_or(&cfg.slots.action),
-                &super::DataWidth {
-                    dim: state_dim,
-                    what: s.key.clone(),
-                    place: String::new(),
-                    names: &[],
-                },
-            )?;
-        }
         Ok(Features {
             action,
             action_dim,
@@ -491,6 +475,41 @@ impl Features {
                 .collect(),
         })
     }
+
+    fn check_widths(&self, cfg: &SourceConfig, feat_path: &Path) -> Result<(), IngestError> {
+        super::check_slot_width(
+            cfg,
+            "action",
+            &cfg.slots.action,
+            &super::DataWidth {
+                dim: self.action_dim,
+                what: self.action.key.clone(),
+                place: format!(" ({})", feat_path.display()),
+                names: &[],
+            },
+        )?;
+        if let Some(s) = self.state.as_ref().filter(|_| self.state_dim > 0) {
+            super::check_slot_width(
+                cfg,
+                "state",
+                cfg.slots.state.as_ref().unwrap_or(&cfg.slots.action),
+                &super::DataWidth {
+                    dim: self.state_dim,
+                    what: s.key.clone(),
+                    place: String::new(),
+                    names: &[],
+                },
+            )?;
+        }
+        Ok(())
+    }
+}
+
+/// The per-step widths of the action and state features `cfg` names
+/// (0 without a state), from `features.json` alone.
+pub(crate) fn step_widths(cfg: &SourceConfig) -> Result<(usize, usize), IngestError> {
+    let f = Features::read(cfg, &cfg.path.join("features.json"))?;
+    Ok((f.action_dim, f.state_dim))
 }
 
 /// A column name as written, else as a step feature with `.` read as `/`.

@@ -9,6 +9,7 @@
 
 use std::collections::{BTreeMap, HashSet};
 use std::path::{Path, PathBuf};
+use std::sync::OnceLock;
 
 use jobs::{
     ErrorRecord, Executor, Job, JobError, JobReport, OutputFile, RunOptions, UnitContext,
@@ -24,6 +25,7 @@ use records::stats::{Field, StatsFile, STATS_FILE};
 use records::JOBS_DIR;
 
 use super::episode_cache;
+use super::quality::{self, QualityDecisions, QualityJob};
 use crate::sources::{merge_counts, open_source, EpisodeRef, ReadCounts, Source};
 use crate::transform::chunking::{ChunkScratch, UnifiedEpisode};
 use crate::transform::stats::{Refinement, StatsAcc, Targets};
@@ -60,8 +62,12 @@ pub struct IngestPlan {
     /// source maps a slot only v2 has).
     table: SlotTable,
     units: Vec<UnitSpec>,
-    /// Episodes `[filter]` left out: `{source, episode, frames, reason}`.
+    /// Episodes `[filter]`'s metadata rules left out:
+    /// `{source, episode, frames, reason}`.
     dropped: Vec<Value>,
+    /// What the quality pass decided, once it has committed (only when the
+    /// config runs one).
+    quality: OnceLock<QualityDecisions>,
 }
 
 impl IngestPlan {
@@ -134,21 +140,32 @@ impl IngestPlan {
             table,
             units,
             dropped,
+            quality: OnceLock::new(),
         })
     }
 
-    /// A pass's job config with the `[filter]` it planned under (absent
-    /// without one, so configs without a filter keep their hash).
-    fn with_filter(&self, mut config: Value) -> Value {
+    /// A pass's job config with the `[filter]` it planned under and the
+    /// quality record it skips episodes by (each absent without one, so
+    /// other configs keep their hash).
+    pub(super) fn with_filter(&self, mut config: Value) -> Value {
         if !self.cfg.filter.is_empty() {
             config["filter"] = json!(self.cfg.filter);
+        }
+        if let Some(q) = self.quality.get() {
+            config["quality_xxh3"] = json!(q.xxh3);
         }
         config
     }
 
-    /// Episodes `[filter]` left out, with the reason.
-    pub fn dropped(&self) -> &[Value] {
-        &self.dropped
+    /// Episodes `[filter]` left out, with the reason: the metadata rules'
+    /// in plan order, then the data rules'.
+    pub fn dropped(&self) -> Vec<Value> {
+        let data = self.quality.get().map(|q| q.dropped.as_slice());
+        self.dropped
+            .iter()
+            .chain(data.unwrap_or_default())
+            .cloned()
+            .collect()
     }
 
     /// The slot table the dataset is written with.
@@ -164,7 +181,11 @@ impl IngestPlan {
         &self.units
     }
 
-    fn unit_episodes(&self, unit: &UnitSpec) -> Result<(usize, Vec<EpisodeRef>), UnitFailure> {
+    /// The source and every planned episode of `unit`.
+    pub(super) fn unit_refs(
+        &self,
+        unit: &UnitSpec,
+    ) -> Result<(usize, Vec<EpisodeRef>), UnitFailure> {
         let p: UnitPayload = unit.payload_as()?;
         let src = self
             .sources
@@ -177,6 +198,16 @@ impl IngestPlan {
             .cloned()
             .collect();
         Ok((p.source, eps))
+    }
+
+    /// The episodes of `unit` the statistics and chunk passes read: the
+    /// planned ones less those the quality pass dropped.
+    fn unit_episodes(&self, unit: &UnitSpec) -> Result<(usize, Vec<EpisodeRef>), UnitFailure> {
+        let (si, mut eps) = self.unit_refs(unit)?;
+        if let Some(q) = self.quality.get() {
+            eps.retain(|e| !q.skip.contains(&(si, e.index)));
+        }
+        Ok((si, eps))
     }
 
     fn job_dir(&self, name: &str) -> PathBuf {
@@ -846,8 +877,16 @@ impl Job for ChunkJob<'_> {
         attr(&mut m, "sources", Value::Array(sources));
         attr(&mut m, "episodes", json!(episodes));
         attr(&mut m, "frames", json!(frames));
-        if !self.plan.dropped.is_empty() {
-            attr(&mut m, "dropped_episodes", json!(self.plan.dropped));
+        if let Some(q) = self.plan.quality.get() {
+            attr(
+                &mut m,
+                "quality",
+                json!({"file": records::QUALITY_FILE, "xxh3": q.xxh3}),
+            );
+        }
+        let dropped = self.plan.dropped();
+        if !dropped.is_empty() {
+            attr(&mut m, "dropped_episodes", json!(dropped));
         }
         attr(&mut m, "failed_units", jobs::failed_units_attr(failed));
         m.provenance = jobs::provenance(&self.config(), inputs.into_values().collect());
@@ -874,6 +913,7 @@ fn with_counts(mut desc: Value, counts: &ReadCounts) -> Value {
 /// What `ingest` did, pass by pass.
 #[derive(Debug)]
 pub struct IngestOutcome {
+    pub quality: Option<JobReport>,
     pub stats: Option<JobReport>,
     pub quantiles: Option<JobReport>,
     pub chunks: Option<JobReport>,
@@ -882,14 +922,16 @@ pub struct IngestOutcome {
 
 impl IngestOutcome {
     pub fn reports(&self) -> impl Iterator<Item = &JobReport> {
-        self.stats
+        self.quality
             .iter()
+            .chain(self.stats.iter())
             .chain(self.quantiles.iter())
             .chain(self.chunks.iter())
     }
 
     fn new(out: &Path) -> Self {
         IngestOutcome {
+            quality: None,
             stats: None,
             quantiles: None,
             chunks: None,
@@ -909,21 +951,57 @@ impl IngestOutcome {
 fn redo_if_derived_changed(
     job: &dyn Job,
     dir: &Path,
-    key: &str,
+    keys: &[&str],
     opts: &RunOptions,
 ) -> Result<RunOptions, IngestError> {
     let mut opts = opts.clone();
     if let Some(mut old) = jobs::stored_config(dir)? {
         let new = job.config();
-        if old.get(key) != new.get(key) {
-            old[key] = new[key].clone();
-            if old == new {
-                tracing::warn!("{}: {key} changed: redoing every unit", job.kind());
-                opts.force = true;
+        let changed: Vec<&str> = keys
+            .iter()
+            .copied()
+            .filter(|k| old.get(k) != new.get(k))
+            .collect();
+        for k in &changed {
+            match new.get(k) {
+                Some(v) => old[k] = v.clone(),
+                None => {
+                    old.as_object_mut().map(|o| o.remove(*k));
+                }
             }
+        }
+        if !changed.is_empty() && old == new {
+            tracing::warn!(
+                "{}: {} changed: redoing every unit",
+                job.kind(),
+                changed.join(", ")
+            );
+            opts.force = true;
         }
     }
     Ok(opts)
+}
+
+/// Runs the quality pass when the config has one and hands its decisions
+/// to the later passes; false when it did not commit (they must not run).
+fn run_quality(
+    plan: &IngestPlan,
+    exec: &dyn Executor,
+    opts: &RunOptions,
+    outcome: &mut IngestOutcome,
+) -> Result<bool, IngestError> {
+    let Some(q) = plan.cfg.quality_pass() else {
+        return Ok(true);
+    };
+    let job = QualityJob { plan, quality: q };
+    let r = jobs::run(&job, &plan.job_dir("quality"), exec, opts).map_err(IngestError::Job)?;
+    let committed = r.committed;
+    outcome.quality = Some(r);
+    if committed {
+        // One plan runs one ingest; a second call decides the same.
+        let _ = plan.quality.set(quality::decisions(plan)?);
+    }
+    Ok(committed)
 }
 
 /// Run the statistics passes only (`pipeline stats`): the histograms, then
@@ -935,8 +1013,23 @@ pub fn compute_stats(
 ) -> Result<IngestOutcome, IngestError> {
     std::fs::create_dir_all(&plan.out).map_err(|e| IngestError::io(&plan.out, e))?;
     let mut outcome = IngestOutcome::new(&plan.out);
+    if !run_quality(plan, exec, opts, &mut outcome)? {
+        return Ok(outcome);
+    }
+    stats_passes(plan, exec, opts, outcome)
+}
+
+/// The statistics pass, then the quantile pass that commits `stats.json`.
+fn stats_passes(
+    plan: &IngestPlan,
+    exec: &dyn Executor,
+    opts: &RunOptions,
+    mut outcome: IngestOutcome,
+) -> Result<IngestOutcome, IngestError> {
     let stats = StatsJob { plan };
-    let r = jobs::run(&stats, &plan.job_dir("stats"), exec, opts).map_err(IngestError::Job)?;
+    let dir = plan.job_dir("stats");
+    let sopts = redo_if_derived_changed(&stats, &dir, &["quality_xxh3"], opts)?;
+    let r = jobs::run(&stats, &dir, exec, &sopts).map_err(IngestError::Job)?;
     let committed = r.committed;
     outcome.stats = Some(r);
     if !committed {
@@ -950,7 +1043,7 @@ pub fn compute_stats(
         plan.units.len()
     );
     let dir = plan.job_dir("quantiles");
-    let qopts = redo_if_derived_changed(&job, &dir, "pass1_xxh3", opts)?;
+    let qopts = redo_if_derived_changed(&job, &dir, &["pass1_xxh3", "quality_xxh3"], opts)?;
     outcome.quantiles = Some(jobs::run(&job, &dir, exec, &qopts).map_err(IngestError::Job)?);
     Ok(outcome)
 }
@@ -965,7 +1058,13 @@ pub fn ingest(
 ) -> Result<IngestOutcome, IngestError> {
     std::fs::create_dir_all(&plan.out).map_err(|e| IngestError::io(&plan.out, e))?;
     let (mut outcome, stats_path) = match &plan.cfg.stats_from {
-        Some(p) => (IngestOutcome::new(&plan.out), p.clone()),
+        Some(p) => {
+            let mut o = IngestOutcome::new(&plan.out);
+            if !run_quality(plan, exec, opts, &mut o)? {
+                return Ok(o);
+            }
+            (o, p.clone())
+        }
         None => {
             let o = compute_stats(plan, exec, opts)?;
             if !o.stats_committed() {
@@ -996,7 +1095,7 @@ pub fn ingest(
     // New statistics invalidate every chunk, but they are derived data, not
     // a config change.
     let dir = plan.job_dir("chunks");
-    let chunk_opts = redo_if_derived_changed(&job, &dir, "stats_xxh3", opts)?;
+    let chunk_opts = redo_if_derived_changed(&job, &dir, &["stats_xxh3", "quality_xxh3"], opts)?;
     outcome.chunks = Some(jobs::run(&job, &dir, exec, &chunk_opts).map_err(IngestError::Job)?);
     Ok(outcome)
 }

@@ -1,5 +1,5 @@
-//! The jobs of this crate: `pipeline ingest` (statistics, quantiles and
-//! chunk passes over one unit plan, recordings' episodes kept between
+//! The jobs of this crate: `pipeline ingest` (quality, statistics,
+//! quantiles and chunk passes over one unit plan, recordings' episodes kept between
 //! them), `pipeline ingest-vqa`, `pipeline make-embodied-vqa`,
 //! `pipeline make-eriq` and `pipeline frames`.
 
@@ -7,5 +7,6 @@ pub mod embodied;
 pub(crate) mod episode_cache;
 pub mod frames;
 pub mod ingest;
+pub mod quality;
 pub mod reasoning;
 pub mod vqa;

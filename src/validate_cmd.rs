@@ -39,7 +39,8 @@ pub struct ValidateArgs {
     /// Write every finding as JSON here (`vla-validate` v1, FORMAT.md).
     #[arg(long)]
     json: Option<PathBuf>,
-    /// Write a Markdown report here.
+    /// Write a Markdown report here, with its plots (SVG: episode lengths,
+    /// per-dimension ranges) beside it as `<report>-<source>-*.svg`.
     #[arg(long)]
     markdown: Option<PathBuf>,
     /// Exit 1 on errors (default), or on warnings too.
@@ -95,7 +96,17 @@ pub fn cmd_validate(a: &ValidateArgs) -> Result<ExitCode> {
         std::fs::write(p, b).with_context(|| format!("writing {}", p.display()))?;
     }
     if let Some(p) = &a.markdown {
-        std::fs::write(p, validate::markdown(&report))
+        // The plots go beside the report, named after it.
+        let prefix = p
+            .file_stem()
+            .map(|s| s.to_string_lossy().to_string())
+            .unwrap_or_else(|| "validate".into());
+        let dir = p.parent().unwrap_or(std::path::Path::new(""));
+        for (name, svg) in validate::plot_files(&report, &prefix) {
+            let f = dir.join(name);
+            std::fs::write(&f, svg).with_context(|| format!("writing {}", f.display()))?;
+        }
+        std::fs::write(p, validate::markdown(&report, Some(&prefix)))
             .with_context(|| format!("writing {}", p.display()))?;
     }
     let limit = match a.fail_on {

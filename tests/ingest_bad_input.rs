@@ -255,10 +255,12 @@ fn validate_names_every_damaged_episode_and_checks_the_rest() {
         .collect();
     assert_eq!(reads.len(), 2, "{reads:?}");
     assert_eq!(reads[0]["episode"], 1);
-    assert!(reads[0]["message"]
+    // The missing file is named in `file`, the reason in `message`.
+    assert!(reads[0]["file"]
         .as_str()
         .unwrap()
-        .contains("episode_000001.parquet"));
+        .ends_with("episode_000001.parquet"));
+    assert!(!reads[0]["message"].as_str().unwrap().is_empty());
     assert_eq!(reads[1]["episode"], 3);
     assert_eq!(reads[1]["frame"], 10);
     assert_eq!(reads[1]["message"], "action dimension 4 is NaN");

@@ -48,6 +48,58 @@ fn validate_agrees_with_lerobot_doctor_on_the_g1_dataset() {
     assert!(c.status.success(), "{}", text(&c));
     let report = std::fs::read_to_string(&md).unwrap();
     assert!(report.contains("| Error | videos |"), "{report}");
+    // The length histogram beside it: 30 bins over 0..max(longest, mean +
+    // 3 sd, horizon), bar heights proportional to the bin counts of the
+    // lengths in the dataset's own episodes.jsonl.
+    assert!(report.contains("![validate-g1-lengths.svg](validate-g1-lengths.svg)"));
+    let svg = std::fs::read_to_string(t.path().join("validate-g1-lengths.svg")).unwrap();
+    let lens: Vec<f64> = std::fs::read_to_string(g1().join("meta/episodes.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| {
+            serde_json::from_str::<serde_json::Value>(l).unwrap()["length"]
+                .as_f64()
+                .unwrap()
+        })
+        .collect();
+    let n = lens.len() as f64;
+    let mean = lens.iter().sum::<f64>() / n;
+    let sd = (lens.iter().map(|l| (l - mean).powi(2)).sum::<f64>() / n).sqrt();
+    let hi = lens
+        .iter()
+        .cloned()
+        .fold(mean + 3.0 * sd, f64::max)
+        .max(30.0);
+    let mut bins = [0f64; 30];
+    for l in &lens {
+        bins[((l / hi * 30.0) as usize).min(29)] += 1.0;
+    }
+    let top = bins.iter().cloned().fold(0.0, f64::max);
+    let heights: Vec<f64> = svg
+        .lines()
+        .filter(|l| l.starts_with("<rect x=") && l.contains("fill=\"#4878a8\""))
+        .map(|l| {
+            l.split("height=\"")
+                .nth(1)
+                .unwrap()
+                .split('"')
+                .next()
+                .unwrap()
+                .parse()
+                .unwrap()
+        })
+        .collect();
+    assert_eq!(heights.len(), 30, "{svg}");
+    for (h, c) in heights.iter().zip(bins) {
+        assert!(
+            (h - c / top * 190.0).abs() < 0.051,
+            "{heights:?} vs {bins:?}"
+        );
+    }
+    for field in ["action", "state"] {
+        let f = std::fs::read_to_string(t.path().join(format!("validate-g1-{field}.svg"))).unwrap();
+        assert_eq!(f.matches(&format!(">{field}[")).count(), 26);
+    }
 }
 
 /// Both tools on damaged copies (tests/python/doctor_corruptions.py): each
@@ -68,10 +120,13 @@ fn validate_catches_every_damage_lerobot_doctor_catches_and_more() {
     assert!(c.status.success(), "{}", text(&c));
     let summary: serde_json::Value =
         serde_json::from_str(String::from_utf8_lossy(&c.stdout).trim()).unwrap();
-    assert_eq!(summary["damages"], 13, "{summary}");
-    // The damage lerobot-doctor 0.2.0 does not see: it decodes only a
-    // video's first frame.
-    assert_eq!(summary["doctor_missed"], serde_json::json!(["bad-tail"]));
+    assert_eq!(summary["damages"], 14, "{summary}");
+    // What lerobot-doctor 0.2.0 does not see: it decodes only a video's
+    // first frame, and does not compare the data files' schemas.
+    assert_eq!(
+        summary["doctor_missed"],
+        serde_json::json!(["bad-tail", "schema"])
+    );
 }
 
 /// `validate PATH --type T`: one dataset, no config, its widths from its
@@ -120,4 +175,116 @@ fn a_dataset_is_validated_without_a_config() {
     let o = run(&["validate", g1().to_str().unwrap(), "--type", "bag"]);
     assert_eq!(o.status.code(), Some(1), "{}", text(&o));
     assert!(text(&o).contains("--config"), "{}", text(&o));
+}
+
+/// The damages of the LeRobot comparison, in the other formats
+/// (tests/python/damage_formats.py): an ALOHA HDF5 folder, an RLDS folder,
+/// a ROS 1 bag.
+#[test]
+fn damaged_hdf5_rlds_and_bag_copies_are_caught() {
+    let t = tempfile::tempdir().unwrap();
+    let fixtures = t.path().join("fixtures");
+    let o = Command::new(python())
+        .arg(repo().join("tests/fixtures/make_hdf5_fixtures.py"))
+        .arg(&fixtures)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", text(&o));
+    let damaged = t.path().join("damaged");
+    let o = Command::new(python())
+        .arg(repo().join("tests/python/damage_formats.py"))
+        .arg(fixtures.join("aloha"))
+        .arg(repo().join("tests/data/rlds-bridge-debug/1.0.0"))
+        .arg(repo().join("tests/data/bags/generated/franka_ros1.bag"))
+        .arg(&damaged)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", text(&o));
+    let made: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let dup = made["duplicate"].as_i64().unwrap();
+    let findings = |args: &[&str]| -> Vec<serde_json::Value> {
+        let j = t.path().join("v.json");
+        let mut a: Vec<&str> = vec!["validate"];
+        a.extend(args);
+        a.extend(["--json", j.to_str().unwrap()]);
+        let o = run(&a);
+        assert_eq!(o.status.code(), Some(1), "errors exit 1: {}", text(&o));
+        let v: serde_json::Value = serde_json::from_slice(&std::fs::read(&j).unwrap()).unwrap();
+        v["findings"].as_array().unwrap().clone()
+    };
+    let has = |fs: &[serde_json::Value], check: &str, pred: &dyn Fn(&serde_json::Value) -> bool| {
+        fs.iter().any(|f| f["check"] == check && pred(f))
+    };
+
+    let aloha = damaged.join("aloha");
+    let fs = findings(&[aloha.to_str().unwrap(), "--type", "aloha"]);
+    assert!(
+        has(&fs, "read", &|f| f["episode"] == 1
+            && f["frame"] == 10
+            && f["message"].as_str().unwrap().contains("value 4 is NaN")),
+        "{fs:#?}"
+    );
+    assert!(
+        has(&fs, "duplicates", &|f| f["episodes"]
+            == serde_json::json!([0, dup])),
+        "{fs:#?}"
+    );
+    assert!(
+        has(&fs, "stuck", &|f| f["dimension"] == "action[5]"),
+        "{fs:#?}"
+    );
+    assert!(
+        has(&fs, "clipped", &|f| f["dimension"] == "action[6]"),
+        "{fs:#?}"
+    );
+
+    let rlds = damaged.join("rlds");
+    let fs = findings(&[rlds.to_str().unwrap(), "--type", "rlds", "--fps", "5"]);
+    assert!(
+        has(&fs, "read", &|f| f["episode"] == 5
+            && f["message"]
+                .as_str()
+                .unwrap()
+                .contains("record 5 (episode 5): data CRC mismatch")),
+        "{fs:#?}"
+    );
+
+    // The bag through its config: cut short, it reads as no topic at all;
+    // the intact one shows its dropped-message gap on the joint topic.
+    let cfg = std::fs::read_to_string(repo().join("configs/bag-franka.toml")).unwrap();
+    let bag_cfg = t.path().join("bag.toml");
+    std::fs::write(
+        &bag_cfg,
+        cfg.replace(
+            "path = \"../tests/data/bags/generated\"",
+            &format!("path = \"{}\"", damaged.display()),
+        )
+        .replace("files = [\"franka_ros1.bag\"]", "files = [\"bag.bag\"]"),
+    )
+    .unwrap();
+    let fs = findings(&["--config", bag_cfg.to_str().unwrap()]);
+    assert!(
+        has(&fs, "read", &|f| f["file"]
+            .as_str()
+            .unwrap()
+            .ends_with("bag.bag")),
+        "{fs:#?}"
+    );
+    let j = t.path().join("intact.json");
+    let o = run(&[
+        "validate",
+        "--config",
+        repo().join("configs/bag-franka.toml").to_str().unwrap(),
+        "--json",
+        j.to_str().unwrap(),
+    ]);
+    assert_eq!(o.status.code(), Some(0), "{}", text(&o));
+    let v: serde_json::Value = serde_json::from_slice(&std::fs::read(&j).unwrap()).unwrap();
+    let fs = v["findings"].as_array().unwrap();
+    assert!(
+        has(fs, "temporal", &|f| f["dimension"]
+            == "/franka/joint_states"
+            && f["severity"] == "warning"),
+        "{fs:#?}"
+    );
 }

@@ -17,6 +17,8 @@ with pyarrow / numpy / file operations:
   no-video    episode 1's video file deleted
   bad-video   episode 2's video file cut to half its bytes
   count       info.json total_frames 100 more than the episodes hold
+  schema      episode 10's timestamp column written as float64 (the others
+              float32)
   length      episodes.jsonl says episode 4 has 50 frames more than its file
               (info.json's total_frames agreeing with the list)
   backwards   episode 8's timestamp at frame 20 repeats frame 18's
@@ -185,6 +187,11 @@ def damage(kind, root, info):
         b[at : at + 65536] = bytes(65536)
         os.chmod(p, 0o644)
         open(p, "wb").write(bytes(b))
+    elif kind == "schema":
+        def f(t):
+            i = t.schema.get_field_index("timestamp")
+            return t.set_column(i, pa.field("timestamp", pa.float64()), t.column("timestamp").cast(pa.float64()))
+        edit_episode(root, info, 10, f)
     elif kind == "count":
         info = dict(info, total_frames=info["total_frames"] + 100)
         json.dump(info, open(os.path.join(root, "meta/info.json"), "w"), indent=4)
@@ -244,7 +251,7 @@ DOCTOR_TO_OURS = {
 EXPECT = {
     "nan": "read", "gap": "temporal", "frozen": "frozen", "stuck": "stuck", "clipped": "clipped",
     "duplicate": "duplicates", "no-video": "videos", "bad-video": "videos", "count": "metadata",
-    "length": "read", "backwards": "read", "spike": "outliers", "bad-tail": "videos",
+    "length": "read", "backwards": "read", "spike": "outliers", "bad-tail": "videos", "schema": "schema",
 }
 
 

@@ -707,6 +707,7 @@ impl LeRobot {
                 segments: Vec::new(),
                 videos: meta.videos.clone(),
                 counts: Default::default(),
+                timing: Vec::new(),
             };
             episode.validate()?;
             sink(episode)?;
@@ -749,6 +750,25 @@ fn declared_totals(
 impl Source for LeRobot {
     fn declared_counts(&self) -> Vec<super::DeclaredCount> {
         self.declared.clone()
+    }
+    fn file_schemas(&self) -> Vec<(String, Vec<(String, String)>)> {
+        let files: std::collections::BTreeSet<&str> =
+            self.refs.iter().map(|r| r.file.as_str()).collect();
+        files
+            .into_iter()
+            .filter_map(|f| {
+                // An unreadable file is the read check's finding.
+                let file = std::fs::File::open(self.cfg.path.join(f)).ok()?;
+                let b = ParquetRecordBatchReaderBuilder::try_new(file).ok()?;
+                let cols = b
+                    .schema()
+                    .fields()
+                    .iter()
+                    .map(|x| (x.name().clone(), x.data_type().to_string()))
+                    .collect();
+                Some((f.to_string(), cols))
+            })
+            .collect()
     }
     fn info(&self) -> SourceInfo<'_> {
         SourceInfo {

@@ -234,6 +234,46 @@ pub struct Episode {
     pub videos: Vec<VideoStream>,
     /// What reading it involved, for the manifest (empty for most sources).
     pub counts: ReadCounts,
+    /// Per recorded topic, its message timing before resampling (a
+    /// recording's first segment carries its recording's; empty for
+    /// sources read at their own frame rate). For `pipeline validate`;
+    /// not kept between the ingest passes.
+    pub timing: Vec<StreamTiming>,
+}
+
+/// How one recorded topic's messages arrived.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct StreamTiming {
+    pub topic: String,
+    pub messages: u64,
+    /// Messages earlier than the one before them (sorted before use).
+    pub out_of_order: u64,
+    /// Messages at the time of the one before them (the later kept).
+    pub repeated: u64,
+    /// Median and longest step between the sorted messages (seconds).
+    pub median_step_s: f64,
+    pub max_step_s: f64,
+    /// Steps longer than 1.5 median steps.
+    pub gaps: u64,
+}
+
+impl StreamTiming {
+    /// The timing of sorted message `times` (seconds) of `topic`.
+    pub fn of(topic: &str, times: &[f64], out_of_order: u64, repeated: u64) -> Self {
+        let mut steps: Vec<f64> = times.windows(2).map(|w| w[1] - w[0]).collect();
+        let max_step_s = steps.iter().copied().fold(0.0, f64::max);
+        steps.sort_by(f64::total_cmp);
+        let median_step_s = steps.get(steps.len() / 2).copied().unwrap_or(0.0);
+        StreamTiming {
+            topic: topic.to_string(),
+            messages: times.len() as u64,
+            out_of_order,
+            repeated,
+            median_step_s,
+            max_step_s,
+            gaps: steps.iter().filter(|&&s| s > 1.5 * median_step_s).count() as u64,
+        }
+    }
 }
 
 impl Episode {
@@ -412,6 +452,13 @@ pub trait Source: Send + Sync {
     /// Totals the metadata declares beside what it lists, for
     /// `pipeline validate` (none for formats without such totals).
     fn declared_counts(&self) -> Vec<DeclaredCount> {
+        Vec::new()
+    }
+    /// Each selected episode's data file (relative to the source root) and
+    /// its columns as `(name, type)`, read from the file's own schema, for
+    /// `pipeline validate`'s drift check (none for formats whose episodes
+    /// share one declared schema).
+    fn file_schemas(&self) -> Vec<(String, Vec<(String, String)>)> {
         Vec::new()
     }
     /// Metadata files the source was opened from, for provenance.

@@ -1044,6 +1044,7 @@ impl Rlds {
             segments: Vec::new(),
             videos,
             counts: Default::default(),
+            timing: Vec::new(),
         };
         episode.validate().map_err(|e| match e {
             IngestError::Episode { frame, reason, .. } => err(match frame {

@@ -286,6 +286,7 @@ fn decode_episode(d: &mut Dec) -> Result<Episode, String> {
             })
         })?,
         counts: serde_json::from_str(&d.str()?).map_err(|e| e.to_string())?,
+        timing: Vec::new(),
     })
 }
 
@@ -322,6 +323,7 @@ mod tests {
                 }],
             }],
             counts: [("held_rows".to_string(), [("a".to_string(), 2u64)].into())].into(),
+            timing: Vec::new(),
         }
     }
 

@@ -489,6 +489,7 @@ impl Agibot {
             segments: segs,
             videos,
             counts,
+            timing: Vec::new(),
         };
         episode.validate()?;
         if n as u64 != r.frames {

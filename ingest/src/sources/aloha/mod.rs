@@ -356,6 +356,7 @@ impl Aloha {
             segments: Vec::new(),
             videos,
             counts: Default::default(),
+            timing: Vec::new(),
         };
         episode.validate()?;
         if t as u64 != r.frames {

@@ -151,12 +151,14 @@ fn missing_topic(
 
 /// Every mapped stream in time order (one warning per topic when the
 /// recording was not), and none empty.
+/// Sorts each stream by time; returns each topic's timing (once per topic).
 fn sort_streams(
     path: &Path,
     episode: i64,
     maps: &[&TopicMap],
     streams: &mut [Signal],
-) -> Result<(), IngestError> {
+) -> Result<Vec<crate::sources::StreamTiming>, IngestError> {
+    let mut timing: Vec<crate::sources::StreamTiming> = Vec::new();
     for (j, s) in streams.iter_mut().enumerate() {
         if s.is_empty() {
             return Err(IngestError::Episode {
@@ -167,6 +169,14 @@ fn sort_streams(
             });
         }
         let (dup, ooo) = resample::sort_samples(&mut s.times, &mut s.values, s.dim);
+        if !timing.iter().any(|t| t.topic == maps[j].topic) {
+            timing.push(crate::sources::StreamTiming::of(
+                &maps[j].topic,
+                &s.times,
+                ooo as u64,
+                dup as u64,
+            ));
+        }
         if dup + ooo > 0 {
             // Every map of the topic sees the same messages, and both
             // passes read the recording: one warning per topic.
@@ -180,7 +190,7 @@ fn sort_streams(
             }
         }
     }
-    Ok(())
+    Ok(timing)
 }
 
 pub struct BagSource {
@@ -307,7 +317,7 @@ impl BagSource {
         );
         hashed?;
         let mut rec = read?;
-        sort_streams(&path, r.index, &maps, &mut rec.streams)?;
+        let mut timing = sort_streams(&path, r.index, &maps, &mut rec.streams)?;
         rec.texts.sort_by(|a, b| a.0.total_cmp(&b.0));
         self.sort_frames(&path, r.index, &mut rec.frames)?;
         let grid = Grid {
@@ -335,6 +345,7 @@ impl BagSource {
             }
             let mut ep = self.segment_episode(r.index + k as i64, &path, &rec, &seg, &fixed_text);
             ep.videos = self.segment_videos(r, &rec, &seg);
+            ep.timing = std::mem::take(&mut timing);
             ep.validate()?;
             sink(ep)?;
         }
@@ -661,6 +672,7 @@ impl BagSource {
             segments: Vec::new(),
             videos: Vec::new(),
             counts: Default::default(),
+            timing: Vec::new(),
         }
     }
 }

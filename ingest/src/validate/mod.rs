@@ -15,7 +15,10 @@
 //!   warning); longer than the mean + 3 standard deviations of the lengths
 //!   (warning, lerobot-doctor's rule).
 //! * `temporal`: steps more than 1.5 control periods apart (gaps; warning)
-//!   and step jitter above 10% of the period (info).
+//!   and step jitter above 10% of the period (info); for recordings, per
+//!   mapped topic before resampling, steps longer than 1.5 times the
+//!   topic's median step (warning) and messages out of time order or at a
+//!   repeated time (info).
 //! * `constant`: a dimension with one value in every frame of every
 //!   episode (warning: an unused or dead channel, normalized to 0).
 //! * `stuck`: a dimension that moves but is unchanged between more than 80%
@@ -35,6 +38,9 @@
 //! * `shift`: a dimension whose mean over the last quarter of the episodes
 //!   is more than 3 standard deviations of the first quarter away from the
 //!   first quarter's mean (lerobot-doctor's rule; warning).
+//! * `schema`: a data file whose columns (names and Arrow types, from its
+//!   own footer) differ from the most common set among the dataset's files
+//!   (LeRobot; warning).
 //! * `metadata`: a total the metadata declares (`meta/info.json`'s
 //!   `total_episodes`, `total_frames`) that its episode list contradicts
 //!   (error).
@@ -56,6 +62,8 @@ use std::path::{Path, PathBuf};
 use serde::Serialize;
 
 use crate::sources::{open_source, Episode, Source};
+
+pub mod plots;
 use crate::{IngestConfig, IngestError};
 
 /// How bad a finding is. `Error`: the data is wrong or missing; `Warning`:
@@ -101,6 +109,12 @@ pub struct SourceSummary {
     pub frames: u64,
     pub action_dim: usize,
     pub state_dim: usize,
+    /// Frames per episode read, for the report's plot.
+    #[serde(skip)]
+    pub lengths: Vec<u64>,
+    /// Per field (action, state), each dimension's range, for the plot.
+    #[serde(skip)]
+    pub ranges: [Vec<plots::DimRange>; 2],
 }
 
 /// The whole result (`--json`).
@@ -152,6 +166,7 @@ pub fn validate(cfg: &IngestConfig, opts: &ValidateOptions) -> Result<ValidateRe
         let src = open_source(sc)?;
         let mut v = SourceChecks::new(src.as_ref(), cfg.chunk.horizon);
         v.declared(src.as_ref());
+        v.schemas(src.as_ref());
         v.read_all(src.as_ref(), &sc.path);
         v.probe_videos(&sc.path, opts);
         // The `type =` spelling of the config.
@@ -247,6 +262,54 @@ impl SourceChecks {
         }
     }
 
+    /// Data files whose columns differ from the most common set: a column
+    /// missing, added, or of another type (schema drift across episodes).
+    fn schemas(&mut self, src: &dyn Source) {
+        let files = src.file_schemas();
+        let mut counts: BTreeMap<&Vec<(String, String)>, usize> = BTreeMap::new();
+        for (_, s) in &files {
+            *counts.entry(s).or_default() += 1;
+        }
+        let Some((&common, _)) = counts.iter().max_by_key(|(_, n)| **n) else {
+            return;
+        };
+        let types: BTreeMap<&str, &str> = common
+            .iter()
+            .map(|(n, t)| (n.as_str(), t.as_str()))
+            .collect();
+        for (file, cols) in files.iter().filter(|(_, s)| s != common) {
+            let mine: BTreeMap<&str, &str> =
+                cols.iter().map(|(n, t)| (n.as_str(), t.as_str())).collect();
+            let mut diff = Vec::new();
+            for (n, t) in &types {
+                match mine.get(n) {
+                    None => diff.push(format!("no column {n}")),
+                    Some(m) if m != t => diff.push(format!("{n} is {m}, not {t}")),
+                    _ => {}
+                }
+            }
+            diff.extend(
+                mine.keys()
+                    .filter(|n| !types.contains_key(*n))
+                    .map(|n| format!("extra column {n}")),
+            );
+            if diff.is_empty() {
+                diff.push("the same columns in another order".into());
+            }
+            let mut f = self.finding(
+                Severity::Warning,
+                "schema",
+                format!(
+                    "columns differ from the other {} file(s): {}",
+                    counts[common],
+                    diff.join("; ")
+                ),
+            );
+            f.file = Some(file.clone());
+            self.findings.push(f);
+        }
+    }
+
     /// The metadata's declared totals against what it lists.
     fn declared(&mut self, src: &dyn Source) {
         for c in src.declared_counts() {
@@ -282,14 +345,15 @@ impl SourceChecks {
     fn read_all(&mut self, src: &dyn Source, root: &Path) {
         for r in src.episodes() {
             let mut inputs = Vec::new();
-            let mut got = None;
+            // A recording is one listed entry and reads as its segments.
+            let mut got = Vec::new();
             let res = src.read(std::slice::from_ref(r), &mut inputs, &mut |ep| {
-                got = Some(ep);
+                got.push(ep);
                 Ok(())
             });
-            match (res, got) {
-                (Ok(()), Some(ep)) => self.episode(&ep, root),
-                (Ok(()), None) => {
+            match res {
+                Ok(()) if !got.is_empty() => got.iter().for_each(|ep| self.episode(ep, root)),
+                Ok(()) => {
                     let mut f = self.finding(
                         Severity::Warning,
                         "read",
@@ -302,7 +366,7 @@ impl SourceChecks {
                     f.file = Some(r.file.clone());
                     self.findings.push(f);
                 }
-                (Err(e), _) => self.read_error(&e, r.index),
+                Err(e) => self.read_error(&e, r.index),
             }
         }
     }
@@ -310,6 +374,15 @@ impl SourceChecks {
     fn read_error(&mut self, e: &IngestError, index: i64) {
         let mut f = self.finding(Severity::Error, "read", e.to_string());
         f.episode = Some(index);
+        // The file, where the error names one, beside the message.
+        let parts = e.to_failure();
+        if let Some(file) = parts.file {
+            f.file = Some(file);
+            f.message = match parts.record {
+                Some(r) => format!("{r}: {}", parts.reason),
+                None => parts.reason,
+            };
+        }
         if let IngestError::Episode {
             path,
             episode,
@@ -328,6 +401,7 @@ impl SourceChecks {
     fn episode(&mut self, ep: &Episode, root: &Path) {
         let n = ep.frames();
         self.timing(ep);
+        self.topic_timing(ep);
         for v in &ep.videos {
             // A file reference (`videos/.../episode_000001.mp4`, a bag); RLDS
             // and HDF5 frames are records inside the episode's own file.
@@ -370,6 +444,46 @@ impl SourceChecks {
             fields,
             fingerprint,
         });
+    }
+
+    /// A recording's topics before resampling: gaps against each topic's
+    /// own median step (warning) and messages out of time order or at a
+    /// repeated time (info; they are sorted, the later of a repeat kept).
+    fn topic_timing(&mut self, ep: &Episode) {
+        for t in &ep.timing {
+            let mut found = Vec::new();
+            if t.gaps > 0 {
+                found.push((
+                    Severity::Warning,
+                    format!(
+                        "{} gap(s) longer than 1.5 times its median step ({:.2} ms); the longest {:.4} s",
+                        t.gaps,
+                        t.median_step_s * 1e3,
+                        t.max_step_s
+                    ),
+                ));
+            }
+            if t.out_of_order + t.repeated > 0 {
+                found.push((
+                    Severity::Info,
+                    format!(
+                        "{} of {} messages out of time order, {} at a repeated time",
+                        t.out_of_order, t.messages, t.repeated
+                    ),
+                ));
+            }
+            for (severity, message) in found {
+                let mut f = self.finding(
+                    severity,
+                    "temporal",
+                    format!("topic {}: {message}", t.topic),
+                );
+                f.episode = Some(ep.index);
+                f.file = Some(ep.file.display().to_string());
+                f.dimension = Some(t.topic.clone());
+                self.findings.push(f);
+            }
+        }
     }
 
     /// Gaps and jitter of one episode's timestamps.
@@ -434,8 +548,35 @@ impl SourceChecks {
             frames: self.episodes.iter().map(|e| e.frames as u64).sum(),
             action_dim: self.dims[0],
             state_dim: self.dims[1],
+            lengths: self.episodes.iter().map(|e| e.frames as u64).collect(),
+            ranges: [0, 1].map(|field| self.ranges(field)),
         };
         (summary, self.findings)
+    }
+
+    /// Each dimension of `field` over every episode read.
+    fn ranges(&self, field: usize) -> Vec<plots::DimRange> {
+        let frames: u64 = self.episodes.iter().map(|e| e.frames as u64).sum();
+        (0..self.dims[field])
+            .map(|d| {
+                let label = format!("{}[{d}]", FIELDS[field]);
+                let st = self.episodes.iter().map(|e| &e.fields[field][d]);
+                let (min, max, sum) = st
+                    .fold((f64::INFINITY, f64::NEG_INFINITY, 0.0), |(lo, hi, s), x| {
+                        (lo.min(x.min), hi.max(x.max), s + x.sum)
+                    });
+                plots::DimRange {
+                    flagged: self
+                        .findings
+                        .iter()
+                        .any(|f| f.dimension.as_deref() == Some(label.as_str())),
+                    label,
+                    min,
+                    max,
+                    mean: sum / frames.max(1) as f64,
+                }
+            })
+            .collect()
     }
 
     fn lengths(&mut self) {
@@ -839,7 +980,7 @@ pub fn summary_text(r: &ValidateReport) -> String {
     let mut s = String::new();
     for src in &r.sources {
         s.push_str(&format!(
-            "{} ({}): {} of {} episodes read, {} frames at {} fps, action {} dims, state {} dims\n",
+            "{} ({}): {} episodes read ({} listed), {} frames at {} fps, action {} dims, state {} dims\n",
             src.name,
             src.kind,
             src.episodes_read,
@@ -893,13 +1034,35 @@ fn episode_list(episodes: &[i64], max: usize) -> String {
     format!(" (episodes {}{more})", shown.join(", "))
 }
 
-/// The Markdown report: the sources, then a table of the findings.
-pub fn markdown(r: &ValidateReport) -> String {
+/// The report's plots (plots.rs) as `(file name, SVG)`, each named
+/// `<prefix>-<source>-lengths.svg` / `-action.svg` / `-state.svg`.
+pub fn plot_files(r: &ValidateReport, prefix: &str) -> Vec<(String, String)> {
+    let mut out = Vec::new();
+    for src in &r.sources {
+        out.push((
+            format!("{prefix}-{}-lengths.svg", src.name),
+            plots::lengths_svg(&src.name, &src.lengths, r.horizon),
+        ));
+        for (field, dims) in FIELDS.iter().zip(&src.ranges) {
+            if !dims.is_empty() {
+                out.push((
+                    format!("{prefix}-{}-{field}.svg", src.name),
+                    plots::ranges_svg(&src.name, field, dims),
+                ));
+            }
+        }
+    }
+    out
+}
+
+/// The Markdown report: the sources, their plots (the files of
+/// [`plot_files`] with `prefix`, when given), then a table of the findings.
+pub fn markdown(r: &ValidateReport, plots_prefix: Option<&str>) -> String {
     let mut s = String::from("# Dataset validation\n\n");
-    s.push_str("| source | type | episodes read | frames | fps | action dims | state dims |\n|---|---|---|---|---|---|---|\n");
+    s.push_str("| source | type | episodes read (listed) | frames | fps | action dims | state dims |\n|---|---|---|---|---|---|---|\n");
     for x in &r.sources {
         s.push_str(&format!(
-            "| {} | {} | {} / {} | {} | {} | {} | {} |\n",
+            "| {} | {} | {} ({}) | {} | {} | {} | {} |\n",
             x.name, x.kind, x.episodes_read, x.episodes, x.frames, x.fps, x.action_dim, x.state_dim
         ));
     }
@@ -910,6 +1073,11 @@ pub fn markdown(r: &ValidateReport) -> String {
         r.count(Severity::Info),
         r.horizon
     ));
+    if let Some(prefix) = plots_prefix {
+        for (name, _) in plot_files(r, prefix) {
+            s.push_str(&format!("![{name}]({name})\n\n"));
+        }
+    }
     s.push_str("| severity | check | where | finding |\n|---|---|---|---|\n");
     for f in &r.findings {
         let mut at = Vec::new();

@@ -12,6 +12,7 @@ use clap::{Args, Parser, Subcommand};
 
 mod bag_cmd;
 mod eval_cmd;
+mod export_cmd;
 mod inspect;
 mod mix_cmd;
 mod query_cmd;
@@ -99,6 +100,12 @@ enum Cmd {
     /// SQL over a shard dataset, scanned lazily (polars): counts per
     /// embodiment / task / episode, episode lengths, code usage.
     Query(query_cmd::QueryArgs),
+    /// Export an action-chunk dataset's episodes to another format
+    /// (`export lerobot`: LeRobot v3.0, one dataset per source).
+    Export {
+        #[command(subcommand)]
+        cmd: export_cmd::ExportCmd,
+    },
     /// Score a model's answers on reasoning benchmarks (`eval eriq`).
     Eval {
         #[command(subcommand)]
@@ -451,6 +458,7 @@ fn main() -> ExitCode {
         Cmd::VlmTokenizer(a) => mix_cmd::cmd_vlm_tokenizer(a),
         Cmd::MakeEmbodiedVqa(a) => mix_cmd::cmd_make_embodied_vqa(a),
         Cmd::MakeEriq(a) => mix_cmd::cmd_make_eriq(a),
+        Cmd::Export { cmd } => export_cmd::cmd_export(cmd),
         Cmd::Eval { cmd } => eval_cmd::cmd_eval(cmd),
         Cmd::Query(a) => query_cmd::cmd_query(a),
         Cmd::Bag { cmd } => bag_cmd::run(cmd),

@@ -13,6 +13,8 @@
 //!   the statistics accumulators, chunking into unified slots.
 //! * [`stages`]: the jobs — ingest (statistics, quantiles, chunks), VQA
 //!   ingest and the embodied template VQA generator.
+//! * [`export`]: a chunk dataset's episodes back out as a LeRobot v3.0
+//!   dataset, read again from its sources.
 //!
 //! Everything after reading is shared, so a chunk means the same thing
 //! whichever format it came from. What ingest writes follows the record
@@ -20,6 +22,7 @@
 
 mod config;
 mod error;
+pub mod export;
 pub mod formats;
 mod once;
 pub mod sources;

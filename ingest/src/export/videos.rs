@@ -1,0 +1,269 @@
+//! Camera videos of an export: which cameras have a video file for every
+//! exported episode, what ffmpeg says the files are, and their copies in
+//! the v3.0 layout (one output file per source file; an episode's
+//! `from_timestamp` is its offset in that file).
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use super::frames::EpisodeRows;
+use crate::IngestError;
+
+/// LeRobot v3.0's video file template.
+pub(crate) const VIDEO_PATH: &str =
+    "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4";
+
+/// What ffmpeg reports about a camera's first file.
+#[derive(Debug, Clone, PartialEq)]
+pub(crate) struct Probe {
+    pub width: u64,
+    pub height: u64,
+    pub codec: String,
+    pub pix_fmt: String,
+}
+
+/// Where one episode's frames of a camera are.
+#[derive(Debug, Clone, PartialEq)]
+pub(crate) struct VideoSpan {
+    pub chunk: i64,
+    pub file: i64,
+    pub from: f64,
+    pub to: f64,
+}
+
+/// A camera in the export.
+pub(crate) struct Camera {
+    /// The feature key (`observation.images.<camera>`).
+    pub key: String,
+    pub probe: Probe,
+    /// Distinct source files (absolute), in output file order.
+    pub files: Vec<PathBuf>,
+    /// Per exported episode, in order.
+    pub spans: Vec<VideoSpan>,
+}
+
+/// The feature key of a source camera.
+pub(crate) fn camera_key(camera: &str) -> String {
+    if camera.starts_with("observation.") {
+        camera.to_string()
+    } else {
+        format!("observation.images.{camera}")
+    }
+}
+
+/// The cameras to export, and a warning for each one left out.
+pub(crate) fn plan_cameras(
+    root: &Path,
+    episodes: &[EpisodeRows],
+    fps: f64,
+    ffmpeg: &Path,
+    chunks_size: i64,
+) -> Result<(Vec<Camera>, Vec<String>), IngestError> {
+    let mut names: Vec<String> = Vec::new();
+    for ep in episodes {
+        for v in &ep.videos {
+            if !names.contains(&v.camera) {
+                names.push(v.camera.clone());
+            }
+        }
+    }
+    let (mut cameras, mut warnings) = (Vec::new(), Vec::new());
+    for name in names {
+        match camera_files(root, episodes, &name) {
+            Ok(paths) => cameras.push(camera(&name, paths, episodes, fps, ffmpeg, chunks_size)?),
+            Err(w) => warnings.push(w),
+        }
+    }
+    Ok((cameras, warnings))
+}
+
+/// Per episode, the camera's file and its offset; or why it is left out.
+fn camera_files(
+    root: &Path,
+    episodes: &[EpisodeRows],
+    name: &str,
+) -> Result<Vec<(PathBuf, f64)>, String> {
+    let mut out = Vec::with_capacity(episodes.len());
+    let mut missing: Vec<String> = Vec::new();
+    for ep in episodes {
+        match ep.videos.iter().find(|v| v.camera == name) {
+            Some(v) if v.path.contains('#') => {
+                return Err(format!(
+                    "camera {name}: its frames are image rows or messages ({}), not video files; \
+                     left out (encoding them to mp4 is not supported)",
+                    v.path
+                ))
+            }
+            Some(v) if root.join(&v.path).is_file() => {
+                out.push((root.join(&v.path), v.time_offset));
+            }
+            Some(v) => missing.push(v.path.clone()),
+            None => missing.push(format!(
+                "(episode {} has no {name} stream)",
+                ep.source_index
+            )),
+        }
+    }
+    if missing.is_empty() {
+        return Ok(out);
+    }
+    Err(format!(
+        "camera {name}: video files missing for {} of {} exported episodes (first: {}); \
+         the camera is left out of the export",
+        missing.len(),
+        episodes.len(),
+        missing[0]
+    ))
+}
+
+fn camera(
+    name: &str,
+    paths: Vec<(PathBuf, f64)>,
+    episodes: &[EpisodeRows],
+    fps: f64,
+    ffmpeg: &Path,
+    chunks_size: i64,
+) -> Result<Camera, IngestError> {
+    let mut index: BTreeMap<PathBuf, i64> = BTreeMap::new();
+    let mut files = Vec::new();
+    let mut spans = Vec::with_capacity(paths.len());
+    for ((path, offset), ep) in paths.into_iter().zip(episodes) {
+        let i = *index.entry(path.clone()).or_insert_with(|| {
+            files.push(path.clone());
+            files.len() as i64 - 1
+        });
+        spans.push(VideoSpan {
+            chunk: i / chunks_size,
+            file: i % chunks_size,
+            from: offset,
+            to: offset + ep.len() as f64 / fps,
+        });
+    }
+    let probe = probe(ffmpeg, &files[0])?;
+    Ok(Camera {
+        key: camera_key(name),
+        probe,
+        files,
+        spans,
+    })
+}
+
+/// Copy every camera's files to `out` in the v3.0 layout.
+pub(crate) fn copy_videos(
+    cameras: &[Camera],
+    out: &Path,
+    chunks_size: i64,
+) -> Result<(), IngestError> {
+    for c in cameras {
+        for (i, src) in c.files.iter().enumerate() {
+            let (chunk, file) = (i as i64 / chunks_size, i as i64 % chunks_size);
+            let dst = out.join(format!(
+                "videos/{}/chunk-{chunk:03}/file-{file:03}.mp4",
+                c.key
+            ));
+            let dir = dst.parent().expect("has a parent");
+            std::fs::create_dir_all(dir).map_err(|e| IngestError::io(dir, e))?;
+            std::fs::copy(src, &dst).map_err(|e| IngestError::io(src, e))?;
+        }
+    }
+    Ok(())
+}
+
+/// Width, height, codec and pixel format of a video's first stream, from
+/// `ffmpeg -i` (no ffprobe needed).
+pub(crate) fn probe(ffmpeg: &Path, file: &Path) -> Result<Probe, IngestError> {
+    let out = Command::new(ffmpeg)
+        .arg("-hide_banner")
+        .arg("-i")
+        .arg(file)
+        .output()
+        .map_err(|e| {
+            IngestError::meta(
+                file,
+                format!(
+                    "cannot run {} to read the video's size and codec ({e}): install ffmpeg, \
+                     pass --ffmpeg PATH / set PIPELINE_FFMPEG, or export with --no-videos",
+                    ffmpeg.display()
+                ),
+            )
+        })?;
+    let text = String::from_utf8_lossy(&out.stderr);
+    text.lines()
+        .find_map(|l| l.split_once("Video: ").map(|(_, v)| v))
+        .and_then(parse_video_line)
+        .ok_or_else(|| {
+            IngestError::meta(
+                file,
+                format!(
+                    "ffmpeg finds no video stream: {}",
+                    text.lines().last().unwrap_or("")
+                ),
+            )
+        })
+}
+
+/// `av1 (libdav1d) (av01 / 0x31307661), yuv420p(tv, bt709), 640x480, ...`
+fn parse_video_line(v: &str) -> Option<Probe> {
+    let parts = top_level_commas(v);
+    let codec = parts.first()?.split_whitespace().next()?.to_string();
+    let pix_fmt = parts.get(1)?.trim().split('(').next()?.trim().to_string();
+    let (width, height) = parts.iter().skip(1).find_map(|p| {
+        let size = p.split_whitespace().next()?;
+        let (w, h) = size.split_once('x')?;
+        Some((w.parse().ok()?, h.parse().ok()?))
+    })?;
+    Some(Probe {
+        width,
+        height,
+        codec,
+        pix_fmt,
+    })
+}
+
+/// Split at commas outside parentheses.
+fn top_level_commas(s: &str) -> Vec<&str> {
+    let (mut out, mut depth, mut start) = (Vec::new(), 0i32, 0usize);
+    for (i, c) in s.char_indices() {
+        match c {
+            '(' | '[' => depth += 1,
+            ')' | ']' => depth -= 1,
+            ',' if depth == 0 => {
+                out.push(&s[start..i]);
+                start = i + 1;
+            }
+            _ => {}
+        }
+    }
+    out.push(&s[start..]);
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn reads_ffmpeg_stream_lines() {
+        let p = parse_video_line(
+            "av1 (libdav1d) (av01 / 0x31307661), yuv420p(tv, bt709), 640x480, 1192 kb/s, 30 fps, 30 tbr",
+        )
+        .unwrap();
+        assert_eq!((p.codec.as_str(), p.pix_fmt.as_str()), ("av1", "yuv420p"));
+        assert_eq!((p.width, p.height), (640, 480));
+        let p = parse_video_line(
+            "h264 (High) (avc1 / 0x31637661), yuv420p(progressive), 1280x720 [SAR 1:1 DAR 16:9], 30 fps",
+        )
+        .unwrap();
+        assert_eq!((p.codec.as_str(), p.width, p.height), ("h264", 1280, 720));
+    }
+
+    #[test]
+    fn keys_are_lerobot_image_features() {
+        assert_eq!(camera_key("head_color"), "observation.images.head_color");
+        assert_eq!(
+            camera_key("observation.images.top"),
+            "observation.images.top"
+        );
+    }
+}

@@ -34,7 +34,7 @@ pub(crate) struct Stats {
 
 /// Statistics of row-major `values` with `dim` columns.
 pub(crate) fn stats_of(values: &[f64], dim: usize, integer: bool) -> Stats {
-    let n = if dim == 0 { 0 } else { values.len() / dim };
+    let n = values.len().checked_div(dim).unwrap_or(0);
     let mut s = Stats {
         integer,
         count: n as u64,

@@ -1,8 +1,11 @@
 #!/usr/bin/env bash
 # `pipeline validate` against lerobot-doctor (`check`, all checks) on the
 # same LeRobot dataset, in one run, best of 3 wall-clock each, and the ratio.
-# Both read every episode's actions and state; lerobot-doctor also opens the
-# videos that exist (header probe), `pipeline validate` checks that they exist.
+# Both read every episode's actions and state and open the videos that
+# exist: lerobot-doctor probes each and decodes its first frame;
+# `pipeline validate` (default `--decode-videos sample`) counts each file's
+# frames and decodes the first and last frame the episodes show. The
+# `--decode-videos none` line (header and frame count only) is for scale.
 #   bench/validate_bench.sh [DATASET] > results/validate/bench.txt
 #   (default: data/lerobot-v21-unitree-g1, 100 episodes)
 set -euo pipefail
@@ -31,9 +34,11 @@ best() {
   echo "$b"
 }
 ours=$(best "$bin" validate --config "$tmp/cfg.toml")
+none=$(best "$bin" validate --config "$tmp/cfg.toml" --decode-videos none)
 doc=$(best "$PIPELINE_PYTHON" -m lerobot_doctor.cli check "$ds" --json)
 echo "dataset: $ds ($(nproc) cores; $(uname -m))"
 echo "pipeline validate:        ${ours} s (best of 3)"
+echo "  --decode-videos none:   ${none} s (best of 3)"
 echo "lerobot-doctor check:     ${doc} s (best of 3, lerobot-doctor $("$PIPELINE_PYTHON" -c 'import lerobot_doctor; print(lerobot_doctor.__version__)'))"
 python3 -c "print(f'ratio (lerobot-doctor / pipeline validate): {$doc / $ours:.1f}x')"
 rm -rf "$tmp"

@@ -291,3 +291,47 @@ fn a_source_file_changed_after_ingest_fails_naming_it() {
     assert!(!out.exists(), "a failed export left {}", out.display());
     assert!(!t.path().join("out.tmp-export").exists());
 }
+
+#[test]
+fn a_ros_bag_and_agibot_world_export_pass_doctor() {
+    let t = tempfile::tempdir().unwrap();
+    // The Franka recording: frames against rosbags + numpy's resampling.
+    let cfg = std::fs::read_to_string(repo().join("configs/bag-franka.toml"))
+        .unwrap()
+        .replace(
+            "\"../tests/data/bags/generated\"",
+            &format!("\"{}/tests/data/bags/generated\"", repo().display()),
+        );
+    let chunks = ingest_to(t.path(), &write(t.path(), "bag.toml", &cfg));
+    let out = t.path().join("bag-lerobot");
+    export_ok(&chunks, &out);
+    doctor(&out);
+    let rec = repo().join("tests/data/bags/generated/franka_ros1.bag");
+    let r = check_export(&out, &chunks, "franka", &format!("bag:{}", rec.display()));
+    assert_eq!(r["episodes"], 2, "{r}");
+
+    // AgiBot World: its fixture videos are stand-in files ffmpeg cannot
+    // read, so the cameras are left out with a warning.
+    let fx = t.path().join("fixtures");
+    let o = Command::new(python())
+        .arg(repo().join("tests/fixtures/make_hdf5_fixtures.py"))
+        .arg(&fx)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", text(&o));
+    let cfg = std::fs::read_to_string(repo().join("configs/agibot-fixture.toml"))
+        .unwrap()
+        .replace("\"../out/fixtures/hdf5/", &format!("\"{}/", fx.display()));
+    let dir = t.path().join("agibot");
+    std::fs::create_dir_all(&dir).unwrap();
+    let chunks = ingest_to(&dir, &write(&dir, "agibot.toml", &cfg));
+    let out = t.path().join("agibot-lerobot");
+    let log = export_ok(&chunks, &out);
+    assert!(log.contains("cannot read"), "{log}");
+    let mut exported = 0;
+    for e in std::fs::read_dir(&out).unwrap() {
+        doctor(&e.unwrap().path());
+        exported += 1;
+    }
+    assert!(exported >= 2, "one LeRobot dataset per AgiBot source");
+}

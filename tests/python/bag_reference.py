@@ -220,4 +220,5 @@ def check_stats(listed, parts, slots, names):
     return worst
 
 
-main()
+if __name__ == "__main__":
+    main()

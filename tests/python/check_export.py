@@ -12,7 +12,10 @@ the chunk dataset; KIND: how to read the source's raw frames:
 * `aloha:ROOT`: ROOT/episode_N.hdf5, action = /action with /base_action
   appended, state = /observations/qpos;
 * `arx:ROOT:K`: ROOT/episode_N.hdf5, state = /observations/qpos,
-  action_t = qpos_{min(t+K, T-1)} (actions from future states).
+  action_t = qpos_{min(t+K, T-1)} (actions from future states);
+* `bag:RECORDING`: the one recording of a bag source, resampled by
+  bag_reference.py (rosbags + numpy); compared to 1e-5, not exactly, as
+  the reference interpolates in float64.
 
 Checks, each failing with an assertion:
 
@@ -103,6 +106,39 @@ def raw_hdf5(root, wanted, future=None):
     return out
 
 
+def raw_bag(manifest, source, recording):
+    """The resampled frames of a recording, by bag_reference.py (rosbags +
+    numpy, the same reference tests/ingest_bags.rs checks the chunks with),
+    keyed by episode index (recording ordinal 0: segment k is episode k)."""
+    sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+    import bag_reference as br
+    from rosbags.typesys import Stores, get_typestore
+
+    src = next(x for x in manifest["attrs"]["sources"] if x["name"] == source)
+    maps = src["action"] + src["state"]
+    n_action = len(src["action"])
+    interps = [x.get("interp", "linear") for x in maps]
+    split = src["resample"]["split"]
+    streams = br.read_streams(recording, maps, src["clock"], get_typestore(Stores.ROS2_HUMBLE))
+    segs = [x for x in br.segments(streams, interps, src["fps"], split["max_gap_s"])
+            if len(x[0]) >= split["min_frames"]]
+    out = {}
+    for k, (t, vals) in enumerate(segs):
+        out[k] = dict(
+            action=np.concatenate(vals[:n_action], axis=1),
+            state=np.concatenate(vals[n_action:], axis=1),
+            timestamp=(t - t[0]).astype(np.float32),
+            tolerance=1e-5,
+        )
+    return out
+
+
+def same(a, b, tol):
+    if tol is None:
+        return np.array_equal(a, b)
+    return a.shape == b.shape and np.allclose(a, b, rtol=tol, atol=tol)
+
+
 def vectors(t, name):
     return np.array(t[name].to_pylist(), np.float32)
 
@@ -121,10 +157,11 @@ def check_frames(t, info, raw, wanted):
         n = len(r["action"])
         assert sel.sum() == n, (src_ep, int(sel.sum()), n)
         assert np.array_equal(fi[sel], np.arange(n)), ("frame_index", src_ep)
-        assert np.array_equal(action[sel], r["action"]), ("action", src_ep)
-        assert np.array_equal(state[sel], r["state"]), ("state", src_ep)
+        tol = r.get("tolerance")
+        assert same(action[sel], r["action"], tol), ("action", src_ep)
+        assert same(state[sel], r["state"], tol), ("state", src_ep)
         want_ts = r["timestamp"] if r["timestamp"] is not None else (np.arange(n) / fps).astype(np.float32)
-        assert np.array_equal(ts[sel], want_ts), ("timestamp", src_ep)
+        assert same(ts[sel], want_ts, tol), ("timestamp", src_ep)
     assert info["total_frames"] == len(ep) and info["total_episodes"] == len(wanted)
     return dict(frames=len(ep), episodes=len(wanted))
 
@@ -235,6 +272,7 @@ def main():
         "lerobot": lambda: raw_lerobot(root, set(wanted)),
         "aloha": lambda: raw_hdf5(root, wanted),
         "arx": lambda: raw_hdf5(root, wanted, future=int(rest[0])),
+        "bag": lambda: raw_bag(manifest, source, root),
     }[how]()
     out = check_frames(t, info, raw, wanted)
     out["stats_max_abs_diff"] = check_stats(t, stats, eps)

@@ -5,7 +5,6 @@
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
-use std::process::Command;
 
 use super::frames::EpisodeRows;
 use crate::IngestError;
@@ -15,13 +14,7 @@ pub(crate) const VIDEO_PATH: &str =
     "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4";
 
 /// What ffmpeg reports about a camera's first file.
-#[derive(Debug, Clone, PartialEq)]
-pub(crate) struct Probe {
-    pub width: u64,
-    pub height: u64,
-    pub codec: String,
-    pub pix_fmt: String,
-}
+pub(crate) type Probe = crate::formats::video::VideoHeader;
 
 /// Where one episode's frames of a camera are.
 #[derive(Debug, Clone, PartialEq)]
@@ -69,13 +62,35 @@ pub(crate) fn plan_cameras(
         }
     }
     let (mut cameras, mut warnings) = (Vec::new(), Vec::new());
+    if !names.is_empty() {
+        ffmpeg_runs(ffmpeg)?;
+    }
     for name in names {
-        match camera_files(root, episodes, &name) {
-            Ok(paths) => cameras.push(camera(&name, paths, episodes, fps, ffmpeg, chunks_size)?),
+        match camera_files(root, episodes, &name)
+            .and_then(|paths| camera(&name, paths, episodes, fps, ffmpeg, chunks_size))
+        {
+            Ok(c) => cameras.push(c),
             Err(w) => warnings.push(w),
         }
     }
     Ok((cameras, warnings))
+}
+
+/// An ffmpeg that does not start is the user's to fix (a file ffmpeg
+/// cannot read only leaves its camera out).
+fn ffmpeg_runs(ffmpeg: &Path) -> Result<(), IngestError> {
+    match std::process::Command::new(ffmpeg).arg("-version").output() {
+        Ok(o) if o.status.success() => Ok(()),
+        r => Err(IngestError::config(
+            "--ffmpeg",
+            format!(
+                "cannot run {} ({}) to read the videos' size and codec: install ffmpeg, pass \
+                 --ffmpeg PATH / set PIPELINE_FFMPEG, or export with --no-videos",
+                ffmpeg.display(),
+                r.map_or_else(|e| e.to_string(), |o| format!("exit {:?}", o.status.code()))
+            ),
+        )),
+    }
 }
 
 /// Per episode, the camera's file and its offset; or why it is left out.
@@ -124,7 +139,7 @@ fn camera(
     fps: f64,
     ffmpeg: &Path,
     chunks_size: i64,
-) -> Result<Camera, IngestError> {
+) -> Result<Camera, String> {
     let mut index: BTreeMap<PathBuf, i64> = BTreeMap::new();
     let mut files = Vec::new();
     let mut spans = Vec::with_capacity(paths.len());
@@ -140,7 +155,13 @@ fn camera(
             to: offset + ep.len() as f64 / fps,
         });
     }
-    let probe = probe(ffmpeg, &files[0])?;
+    let probe = crate::formats::video::header(ffmpeg, &files[0]).map_err(|e| {
+        format!(
+            "camera {name}: ffmpeg ({}) cannot read {}: {e}; the camera is left out of the export",
+            ffmpeg.display(),
+            files[0].display()
+        )
+    })?;
     Ok(Camera {
         key: camera_key(name),
         probe,
@@ -170,93 +191,9 @@ pub(crate) fn copy_videos(
     Ok(())
 }
 
-/// Width, height, codec and pixel format of a video's first stream, from
-/// `ffmpeg -i` (no ffprobe needed).
-pub(crate) fn probe(ffmpeg: &Path, file: &Path) -> Result<Probe, IngestError> {
-    let out = Command::new(ffmpeg)
-        .arg("-hide_banner")
-        .arg("-i")
-        .arg(file)
-        .output()
-        .map_err(|e| {
-            IngestError::meta(
-                file,
-                format!(
-                    "cannot run {} to read the video's size and codec ({e}): install ffmpeg, \
-                     pass --ffmpeg PATH / set PIPELINE_FFMPEG, or export with --no-videos",
-                    ffmpeg.display()
-                ),
-            )
-        })?;
-    let text = String::from_utf8_lossy(&out.stderr);
-    text.lines()
-        .find_map(|l| l.split_once("Video: ").map(|(_, v)| v))
-        .and_then(parse_video_line)
-        .ok_or_else(|| {
-            IngestError::meta(
-                file,
-                format!(
-                    "ffmpeg finds no video stream: {}",
-                    text.lines().last().unwrap_or("")
-                ),
-            )
-        })
-}
-
-/// `av1 (libdav1d) (av01 / 0x31307661), yuv420p(tv, bt709), 640x480, ...`
-fn parse_video_line(v: &str) -> Option<Probe> {
-    let parts = top_level_commas(v);
-    let codec = parts.first()?.split_whitespace().next()?.to_string();
-    let pix_fmt = parts.get(1)?.trim().split('(').next()?.trim().to_string();
-    let (width, height) = parts.iter().skip(1).find_map(|p| {
-        let size = p.split_whitespace().next()?;
-        let (w, h) = size.split_once('x')?;
-        Some((w.parse().ok()?, h.parse().ok()?))
-    })?;
-    Some(Probe {
-        width,
-        height,
-        codec,
-        pix_fmt,
-    })
-}
-
-/// Split at commas outside parentheses.
-fn top_level_commas(s: &str) -> Vec<&str> {
-    let (mut out, mut depth, mut start) = (Vec::new(), 0i32, 0usize);
-    for (i, c) in s.char_indices() {
-        match c {
-            '(' | '[' => depth += 1,
-            ')' | ']' => depth -= 1,
-            ',' if depth == 0 => {
-                out.push(&s[start..i]);
-                start = i + 1;
-            }
-            _ => {}
-        }
-    }
-    out.push(&s[start..]);
-    out
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn reads_ffmpeg_stream_lines() {
-        let p = parse_video_line(
-            "av1 (libdav1d) (av01 / 0x31307661), yuv420p(tv, bt709), 640x480, 1192 kb/s, 30 fps, 30 tbr",
-        )
-        .unwrap();
-        assert_eq!((p.codec.as_str(), p.pix_fmt.as_str()), ("av1", "yuv420p"));
-        assert_eq!((p.width, p.height), (640, 480));
-        let p = parse_video_line(
-            "h264 (High) (avc1 / 0x31637661), yuv420p(progressive), 1280x720 [SAR 1:1 DAR 16:9], 30 fps",
-        )
-        .unwrap();
-        assert_eq!((p.codec.as_str(), p.width, p.height), ("h264", 1280, 720));
-    }
 
     #[test]
     fn keys_are_lerobot_image_features() {

@@ -8,16 +8,36 @@
 use std::path::Path;
 use std::process::Command;
 
-/// A video stream as ffmpeg reads it.
+/// A video stream's header as ffmpeg reads it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct VideoHeader {
+    pub codec: String,
+    pub pix_fmt: String,
+    pub width: u64,
+    pub height: u64,
+    /// The stream's nominal rate (`30 fps` in ffmpeg's stream line; 0 when
+    /// it gives none).
+    pub fps: f64,
+}
+
+/// A video stream and how many frames it holds.
 #[derive(Debug, Clone, PartialEq)]
 pub struct VideoProbe {
-    pub codec: String,
-    pub width: u32,
-    pub height: u32,
-    /// The stream's nominal rate (`30 fps` in ffmpeg's stream line).
-    pub fps: f64,
+    pub header: VideoHeader,
     /// Video packets, each one frame.
     pub frames: u64,
+}
+
+/// The header of the first video stream of `path` (`ffmpeg -i`, nothing
+/// decoded); the error is ffmpeg's complaint.
+pub fn header(ffmpeg: &Path, path: &Path) -> Result<VideoHeader, String> {
+    let out = Command::new(ffmpeg)
+        .args(["-hide_banner", "-nostdin", "-i"])
+        .arg(path)
+        .output()
+        .map_err(|e| format!("cannot run {}: {e}", ffmpeg.display()))?;
+    let log = String::from_utf8_lossy(&out.stderr);
+    stream_header(&log).ok_or_else(|| format!("no video stream: {}", last_line(&log)))
 }
 
 /// Header and frame count of the first video stream of `path`; the error
@@ -33,7 +53,19 @@ pub fn probe(ffmpeg: &Path, path: &Path) -> Result<VideoProbe, String> {
     if !out.status.success() {
         return Err(complaint(&log));
     }
-    parse_probe(&log).ok_or_else(|| format!("ffmpeg printed no video stream: {}", complaint(&log)))
+    let header = stream_header(&log)
+        .ok_or_else(|| format!("no video stream: {}", complaint(&log)))?;
+    let frames = log
+        .rsplit("frame=")
+        .next()
+        .filter(|_| log.contains("frame="))
+        .and_then(|r| r.split_whitespace().next()?.parse().ok())
+        .ok_or_else(|| format!("ffmpeg counted no frames: {}", last_line(&log)))?;
+    Ok(VideoProbe { header, frames })
+}
+
+fn last_line(log: &str) -> &str {
+    log.lines().rev().map(str::trim).find(|l| !l.is_empty()).unwrap_or("")
 }
 
 /// Whether the frame at `seconds` decodes (ffmpeg exits cleanly and says
@@ -88,37 +120,48 @@ fn complaint(log: &str) -> String {
     line.to_string()
 }
 
-/// The `Stream #0:0...: Video: <codec> ..., WxH ..., N fps` line and the
-/// last `frame= N` of ffmpeg's log.
-fn parse_probe(log: &str) -> Option<VideoProbe> {
+/// The first `Stream #...: Video: <codec> (...), <pix_fmt>(...), WxH ...,
+/// N fps, ...` line of ffmpeg's log.
+fn stream_header(log: &str) -> Option<VideoHeader> {
     let line = log
         .lines()
-        .find(|l| l.trim_start().starts_with("Stream #") && l.contains(": Video: "))?;
-    let spec = line.split(": Video: ").nth(1)?;
-    let codec = spec.split([' ', ',']).next()?.to_string();
-    let (width, height) = spec.split([' ', ',']).find_map(|w| {
-        let (a, b) = w.split_once('x')?;
-        Some((a.parse().ok()?, b.parse().ok()?))
+        .find(|l| l.trim_start().starts_with("Stream #") && l.contains("Video: "))?;
+    let parts = top_level_commas(line.split_once("Video: ")?.1);
+    let codec = parts.first()?.split_whitespace().next()?.to_string();
+    let pix_fmt = parts.get(1)?.trim().split('(').next()?.trim().to_string();
+    let (width, height) = parts.iter().skip(1).find_map(|p| {
+        let (w, h) = p.split_whitespace().next()?.split_once('x')?;
+        Some((w.parse().ok()?, h.parse().ok()?))
     })?;
-    let fps = spec
-        .split(", ")
-        .find_map(|p| p.strip_suffix(" fps")?.trim().parse::<f64>().ok())
+    let fps = parts
+        .iter()
+        .find_map(|p| p.trim().strip_suffix(" fps")?.trim().parse::<f64>().ok())
         .unwrap_or(0.0);
-    let frames = log
-        .rsplit("frame=")
-        .next()
-        .filter(|_| log.contains("frame="))?
-        .split_whitespace()
-        .next()?
-        .parse()
-        .ok()?;
-    Some(VideoProbe {
+    Some(VideoHeader {
         codec,
+        pix_fmt,
         width,
         height,
         fps,
-        frames,
     })
+}
+
+/// Split at commas outside parentheses and brackets.
+fn top_level_commas(s: &str) -> Vec<&str> {
+    let (mut out, mut depth, mut start) = (Vec::new(), 0i32, 0usize);
+    for (i, c) in s.char_indices() {
+        match c {
+            '(' | '[' => depth += 1,
+            ')' | ']' => depth -= 1,
+            ',' if depth == 0 => {
+                out.push(&s[start..i]);
+                start = i + 1;
+            }
+            _ => {}
+        }
+    }
+    out.push(&s[start..]);
+    out
 }
 
 #[cfg(test)]
@@ -128,11 +171,16 @@ mod tests {
         let log = "Input #0, mov,mp4,m4a,3gp,3g2,mj2, from 'e.mp4':\n  \
             Stream #0:0[0x1](und): Video: av1 (Main) (av01 / 0x31307661), yuv420p(tv), 640x480 [SAR 1:1 DAR 4:3], 2317 kb/s, 29.97 fps, 30 tbr, 15360 tbn (default)\n\
             frame=  100 fps=0.0 q=-1.0 size=N/A\rframe=  393 fps=0.0 q=-1.0 Lsize=N/A time=00:00:13.10\n";
-        let p = super::parse_probe(log).unwrap();
+        let p = super::stream_header(log).unwrap();
         assert_eq!(
-            (p.codec.as_str(), p.width, p.height, p.fps, p.frames),
-            ("av1", 640, 480, 29.97, 393)
+            (p.codec.as_str(), p.pix_fmt.as_str(), p.width, p.height, p.fps),
+            ("av1", "yuv420p", 640, 480, 29.97)
         );
+        let h = super::stream_header(
+            "  Stream #0:0: Video: h264 (High) (avc1 / 0x31637661), yuv420p(progressive), 1280x720 [SAR 1:1 DAR 16:9], 30 fps",
+        )
+        .unwrap();
+        assert_eq!((h.codec.as_str(), h.width, h.height, h.fps), ("h264", 1280, 720, 30.0));
         assert_eq!(
             super::complaint("\n[in#0 @ 0x55dde7804080] moov atom not found\n"),
             "moov atom not found"

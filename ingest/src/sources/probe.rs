@@ -24,10 +24,19 @@ pub fn single_source(
     kind: SourceKind,
     fps: Option<f64>,
 ) -> Result<IngestConfig, IngestError> {
-    let name: String = path
-        .file_name()
-        .map(|n| n.to_string_lossy().to_string())
-        .unwrap_or_default()
+    let base = |p: &Path| {
+        p.file_name()
+            .map(|n| n.to_string_lossy().to_string())
+            .unwrap_or_default()
+    };
+    // A TFDS version folder (`1.0.0`) is named with its dataset's folder.
+    let mut name = base(path);
+    if name.starts_with(|c: char| c.is_ascii_digit()) {
+        if let Some(parent) = path.parent().map(base).filter(|p| !p.is_empty()) {
+            name = format!("{parent}-{name}");
+        }
+    }
+    let name: String = name
         .chars()
         .map(|c| {
             if c.is_ascii_alphanumeric() || "_.-".contains(c) {

@@ -884,10 +884,11 @@ impl SourceChecks {
                 ),
             ));
         }
-        if p.fps > 0.0 && (p.fps - u.fps).abs() > 1.0 {
+        let fps = p.header.fps;
+        if fps > 0.0 && (fps - u.fps).abs() > 1.0 {
             out.push((
                 Severity::Warning,
-                format!("is {} fps, the dataset {} fps", p.fps, u.fps),
+                format!("is {fps} fps, the dataset {} fps", u.fps),
             ));
         }
         out

@@ -53,8 +53,8 @@ pub fn probe(ffmpeg: &Path, path: &Path) -> Result<VideoProbe, String> {
     if !out.status.success() {
         return Err(complaint(&log));
     }
-    let header = stream_header(&log)
-        .ok_or_else(|| format!("no video stream: {}", complaint(&log)))?;
+    let header =
+        stream_header(&log).ok_or_else(|| format!("no video stream: {}", complaint(&log)))?;
     let frames = log
         .rsplit("frame=")
         .next()
@@ -65,7 +65,11 @@ pub fn probe(ffmpeg: &Path, path: &Path) -> Result<VideoProbe, String> {
 }
 
 fn last_line(log: &str) -> &str {
-    log.lines().rev().map(str::trim).find(|l| !l.is_empty()).unwrap_or("")
+    log.lines()
+        .rev()
+        .map(str::trim)
+        .find(|l| !l.is_empty())
+        .unwrap_or("")
 }
 
 /// Whether the frame at `seconds` decodes (ffmpeg exits cleanly and says
@@ -173,14 +177,23 @@ mod tests {
             frame=  100 fps=0.0 q=-1.0 size=N/A\rframe=  393 fps=0.0 q=-1.0 Lsize=N/A time=00:00:13.10\n";
         let p = super::stream_header(log).unwrap();
         assert_eq!(
-            (p.codec.as_str(), p.pix_fmt.as_str(), p.width, p.height, p.fps),
+            (
+                p.codec.as_str(),
+                p.pix_fmt.as_str(),
+                p.width,
+                p.height,
+                p.fps
+            ),
             ("av1", "yuv420p", 640, 480, 29.97)
         );
         let h = super::stream_header(
             "  Stream #0:0: Video: h264 (High) (avc1 / 0x31637661), yuv420p(progressive), 1280x720 [SAR 1:1 DAR 16:9], 30 fps",
         )
         .unwrap();
-        assert_eq!((h.codec.as_str(), h.width, h.height, h.fps), ("h264", 1280, 720, 30.0));
+        assert_eq!(
+            (h.codec.as_str(), h.width, h.height, h.fps),
+            ("h264", 1280, 720, 30.0)
+        );
         assert_eq!(
             super::complaint("\n[in#0 @ 0x55dde7804080] moov atom not found\n"),
             "moov atom not found"

@@ -255,10 +255,22 @@ fn aloha_and_arx_hdf5_export_one_dataset_per_source() {
         .replace("\"../out/fixtures/hdf5/", &format!("\"{}/", fx.display()));
     let chunks = ingest_to(t.path(), &write(t.path(), "aloha.toml", &cfg));
     let out = t.path().join("hdf5-lerobot");
-    let log = export_ok(&chunks, &out);
-    assert!(log.contains("not video files"), "{log}");
-    doctor(&out.join("aloha"));
+    export_ok(&chunks, &out);
+    let report = doctor(&out.join("aloha"));
+    assert_eq!(doctor_check(&report, "Video Integrity")["severity"], "PASS");
     doctor(&out.join("arx_x7s"));
+    // The cameras' image rows, encoded: PyAV decodes each episode's file to
+    // its frames, each the HDF5 row Pillow decodes (lossy, same picture).
+    let o = Command::new(python())
+        .arg(repo().join("tests/python/check_encoded_video.py"))
+        .arg(out.join("aloha"))
+        .arg(fx.join("aloha"))
+        .arg("observation.images.cam_high")
+        .arg("/observations/images/cam_high")
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", text(&o));
+    println!("{}", String::from_utf8_lossy(&o.stdout).trim());
     let aloha = format!("aloha:{}", fx.join("aloha").display());
     let r = check_export(&out.join("aloha"), &chunks, "aloha", &aloha);
     assert!(r["frames"].as_u64().unwrap() > 0);

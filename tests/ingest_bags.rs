@@ -376,6 +376,28 @@ horizon = 10
     ]);
     assert_eq!(o.status.code(), Some(0), "{}", text(&o));
     check_frames(&images, t.path(), 448);
+    // Exported to LeRobot, the camera topic becomes a video, one frame per
+    // exported frame, each the image rosbags reads for that moment.
+    let lerobot = t.path().join("lerobot");
+    let o = run(&[
+        "export",
+        "lerobot",
+        "--from",
+        out.to_str().unwrap(),
+        "--out",
+        lerobot.to_str().unwrap(),
+        "--ffmpeg",
+        ff.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", text(&o));
+    let c = std::process::Command::new(python())
+        .arg(&script)
+        .args(["export", lerobot.to_str().unwrap()])
+        .arg(t.path().join("cam_bag"))
+        .output()
+        .unwrap();
+    assert!(c.status.success(), "{}", text(&c));
+    println!("{}", String::from_utf8_lossy(&c.stdout).trim());
     // A camera topic the recording lacks is named with the topics it has.
     let bad = t.path().join("bad.toml");
     let cfg_text = std::fs::read_to_string(&cfg).unwrap();

@@ -5,6 +5,11 @@
                                     15 Hz from 0.2 s to 3.5 s
     camera_bag.py check DATASET BAG every chunk's `video` entry against the
                                     camera messages as rosbags reads them
+    camera_bag.py export LEROBOT BAG the camera video of `pipeline export
+                                    lerobot`, decoded by PyAV: one frame per
+                                    exported frame, each the image of the
+                                    message shown then (Pillow, to a mean
+                                    absolute difference under 6 of 255)
 
 The expected frame of a chunk is the latest camera message logged at or
 before the chunk's first step (the first message for steps before any);
@@ -94,8 +99,37 @@ def check(dataset: Path, bag: Path):
           f"({before_any} before the first frame)")
 
 
+def export(lerobot: Path, bag: Path):
+    import av
+
+    with AnyReader([bag]) as r:
+        first = next(t for c, t, _ in r.messages() if c.topic == JOINTS)
+        cam = [(t, r.deserialize(raw, c.msgtype)) for c, t, raw in r.messages() if c.topic == CAMERA]
+    times = np.asarray([t for t, _ in cam], dtype=np.int64)
+    info = json.loads((lerobot / "meta/info.json").read_text())
+    key = "observation.images." + CAMERA
+    assert info["features"][key]["dtype"] == "video", list(info["features"])
+    data = pq.read_table(lerobot / "data/chunk-000/file-000.parquet", columns=["timestamp"]).to_pylist()
+    video = lerobot / info["video_path"].format(video_key=key, chunk_index=0, file_index=0)
+    with av.open(str(video)) as c:
+        frames = [f.to_ndarray(format="rgb24") for f in c.decode(c.streams.video[0])]
+    assert len(frames) == len(data), (len(frames), len(data))
+    worst = 0.0
+    for row, got in zip(data, frames):
+        at = first + round(row["timestamp"] * 1e9)
+        i = max(int(np.searchsorted(times, at, side="right")) - 1, 0)
+        want = np.asarray(Image.open(io.BytesIO(bytes(cam[i][1].data))).convert("RGB"))
+        d = float(np.abs(got.astype(np.int16) - want.astype(np.int16)).mean())
+        assert d < 6.0, (row["timestamp"], i, d)
+        worst = max(worst, d)
+    print(f"{len(frames)} exported frames decode to the rosbags images shown then "
+          f"(worst mean |difference| {worst:.2f} of 255)")
+
+
 if __name__ == "__main__":
     if sys.argv[1] == "write":
         write(Path(sys.argv[2]))
+    elif sys.argv[1] == "export":
+        export(Path(sys.argv[2]), Path(sys.argv[3]))
     else:
         check(Path(sys.argv[2]), Path(sys.argv[3]))

@@ -36,6 +36,10 @@ use stats::{stats_of, Stats};
 use videos::{Camera, VideoSpan};
 use write::EpisodeMeta;
 
+/// Where, inside the export being built, stored camera images are encoded
+/// before their files are placed (removed once they are).
+const ENCODED: &str = ".encoded-videos";
+
 /// What to export and how.
 #[derive(Debug, Clone)]
 pub struct ExportOptions {
@@ -241,6 +245,7 @@ fn export_source(
             frames.fps,
             &opts.ffmpeg,
             CHUNKS_SIZE,
+            &dir.join(ENCODED),
         )?;
         warnings.extend(w);
         c
@@ -253,6 +258,10 @@ fn export_source(
     let placed = place(&frames, dims(&frames));
     write_data(dir, &frames, &placed)?;
     videos::copy_videos(&cameras, dir, CHUNKS_SIZE)?;
+    let encoded = dir.join(ENCODED);
+    if encoded.exists() {
+        std::fs::remove_dir_all(&encoded).map_err(|e| IngestError::io(&encoded, e))?;
+    }
     write_meta(dir, cfg, &frames, &placed, &cameras)?;
     Ok(ExportedSource {
         source: cfg.name.clone(),

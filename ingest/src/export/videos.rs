@@ -45,13 +45,16 @@ pub(crate) fn camera_key(camera: &str) -> String {
     }
 }
 
-/// The cameras to export, and a warning for each one left out.
+/// The cameras to export, and a warning for each one left out. Cameras
+/// stored as images (HDF5 image rows, a recording's image topic) are
+/// encoded to one mp4 per episode under `scratch`, then copied like files.
 pub(crate) fn plan_cameras(
     root: &Path,
     episodes: &[EpisodeRows],
     fps: f64,
     ffmpeg: &Path,
     chunks_size: i64,
+    scratch: &Path,
 ) -> Result<(Vec<Camera>, Vec<String>), IngestError> {
     let mut names: Vec<String> = Vec::new();
     for ep in episodes {
@@ -67,6 +70,10 @@ pub(crate) fn plan_cameras(
     }
     for name in names {
         match camera_files(root, episodes, &name)
+            .or_else(|stored| match stored {
+                Stored::Images => encode_camera(root, episodes, &name, fps, ffmpeg, scratch),
+                Stored::Missing(why) => Err(why),
+            })
             .and_then(|paths| camera(&name, paths, episodes, fps, ffmpeg, chunks_size))
         {
             Ok(c) => cameras.push(c),
@@ -93,23 +100,73 @@ fn ffmpeg_runs(ffmpeg: &Path) -> Result<(), IngestError> {
     }
 }
 
-/// Per episode, the camera's file and its offset; or why it is left out.
+/// Why a camera has no video file per episode.
+enum Stored {
+    /// Its frames are stored images (`<file>#<dataset or topic>`).
+    Images,
+    /// Files are missing: the warning.
+    Missing(String),
+}
+
+/// Per episode, the camera's stored images encoded to an mp4 under
+/// `scratch` (offset 0), one frame per exported frame: the image the
+/// source shows at that frame's time.
+fn encode_camera(
+    root: &Path,
+    episodes: &[EpisodeRows],
+    name: &str,
+    fps: f64,
+    ffmpeg: &Path,
+    scratch: &Path,
+) -> Result<Vec<(PathBuf, f64)>, String> {
+    let dir = scratch.join(camera_key(name));
+    std::fs::create_dir_all(&dir).map_err(|e| format!("{}: {e}", dir.display()))?;
+    let mut out = Vec::with_capacity(episodes.len());
+    let mut size = None;
+    for (k, ep) in episodes.iter().enumerate() {
+        let v =
+            ep.videos.iter().find(|v| v.camera == name).ok_or_else(|| {
+                format!("camera {name}: episode {} has no stream", ep.source_index)
+            })?;
+        let frames: Vec<i64> = ep
+            .timestamps
+            .iter()
+            .map(|&t| v.frame_at(t as f64).frame_index)
+            .collect();
+        let why = |e: String| {
+            format!(
+                "camera {name}: episode {}: {e}; the camera is left out of the export",
+                ep.source_index
+            )
+        };
+        let stills = crate::stages::frames::read_stills(root, &v.path, &frames).map_err(why)?;
+        // Every episode at the size of the first one's first image.
+        if size.is_none() {
+            let (w, h) = stills
+                .first()
+                .and_then(|s| s.size())
+                .ok_or_else(|| why("the first image's size is unreadable".into()))?;
+            size = Some((w + w % 2, h + h % 2));
+        }
+        let file = dir.join(format!("episode-{k:06}.mp4"));
+        let size = size.expect("set above");
+        crate::stages::frames::encode_video(ffmpeg, &stills, fps, size, &file).map_err(why)?;
+        out.push((file, 0.0));
+    }
+    Ok(out)
+}
+
+/// Per episode, the camera's file and its offset; or why it has none.
 fn camera_files(
     root: &Path,
     episodes: &[EpisodeRows],
     name: &str,
-) -> Result<Vec<(PathBuf, f64)>, String> {
+) -> Result<Vec<(PathBuf, f64)>, Stored> {
     let mut out = Vec::with_capacity(episodes.len());
     let mut missing: Vec<String> = Vec::new();
     for ep in episodes {
         match ep.videos.iter().find(|v| v.camera == name) {
-            Some(v) if v.path.contains('#') => {
-                return Err(format!(
-                    "camera {name}: its frames are image rows or messages ({}), not video files; \
-                     left out (encoding them to mp4 is not supported)",
-                    v.path
-                ))
-            }
+            Some(v) if v.path.contains('#') => return Err(Stored::Images),
             Some(v) if root.join(&v.path).is_file() => {
                 out.push((root.join(&v.path), v.time_offset));
             }
@@ -123,13 +180,13 @@ fn camera_files(
     if missing.is_empty() {
         return Ok(out);
     }
-    Err(format!(
+    Err(Stored::Missing(format!(
         "camera {name}: video files missing for {} of {} exported episodes (first: {}); \
          the camera is left out of the export",
         missing.len(),
         episodes.len(),
         missing[0]
-    ))
+    )))
 }
 
 fn camera(

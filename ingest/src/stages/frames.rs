@@ -553,7 +553,7 @@ fn decode_runs(
 
 /// A still image to re-encode: its bytes and how ffmpeg is to read them.
 #[derive(Debug, Clone, PartialEq)]
-enum Still {
+pub(crate) enum Still {
     Jpeg(Vec<u8>),
     Png(Vec<u8>),
     /// Raw pixels of one frame, in an ffmpeg pixel format.
@@ -608,6 +608,20 @@ impl Still {
             Still::Jpeg(b) | Still::Png(b) | Still::Raw { bytes: b, .. } => b,
         }
     }
+
+    /// Width and height, from the image's own header.
+    pub(crate) fn size(&self) -> Option<(u32, u32)> {
+        match self {
+            Still::Jpeg(b) => jpeg_size(b).map(|(w, h)| (w as u32, h as u32)),
+            // IHDR: width and height, big-endian, at bytes 16..24.
+            Still::Png(b) if b.len() >= 24 => Some((
+                u32::from_be_bytes([b[16], b[17], b[18], b[19]]),
+                u32::from_be_bytes([b[20], b[21], b[22], b[23]]),
+            )),
+            Still::Png(_) => None,
+            Still::Raw { width, height, .. } => Some((*width as u32, *height as u32)),
+        }
+    }
 }
 
 /// Re-encodes every still, each run of one kind and size through one
@@ -658,6 +672,15 @@ fn decode_rows(
     key: &str,
     frames: &[i64],
 ) -> Result<Vec<Result<Decoded, String>>, String> {
+    Ok(encode_stills(opts, read_rows(path, key, frames)?))
+}
+
+/// Rows `frames` of the image dataset `key` of an HDF5 file, as stills.
+fn read_rows(
+    path: &Path,
+    key: &str,
+    frames: &[i64],
+) -> Result<Vec<Result<(f64, Still), String>>, String> {
     let h5 = crate::formats::hdf5::H5::open(path)?;
     let (shape, _) = h5
         .shape(key)?
@@ -684,10 +707,7 @@ fn decode_rows(
         };
         Ok((f64::NAN, still))
     };
-    Ok(encode_stills(
-        opts,
-        frames.iter().map(|&f| read(f)).collect(),
-    ))
+    Ok(frames.iter().map(|&f| read(f)).collect())
 }
 
 /// Entries `frames` (step indices) of the bytes feature `feature` of record
@@ -807,6 +827,16 @@ fn decode_messages(
     topic: &str,
     frames: &[i64],
 ) -> Result<Vec<Result<Decoded, String>>, String> {
+    Ok(encode_stills(opts, read_messages(path, topic, frames)?))
+}
+
+/// Messages `frames` (sorted, distinct indices on the topic) of an image
+/// topic, as stills at their log times.
+fn read_messages(
+    path: &Path,
+    topic: &str,
+    frames: &[i64],
+) -> Result<Vec<Result<(f64, Still), String>>, String> {
     let bag = ros::open_bag(path).map_err(|e| e.to_string())?;
     let conn = bag
         .connections()
@@ -830,15 +860,111 @@ fn decode_messages(
             found.insert(i, still.map(|s| (msg.log_time as f64 * 1e-9, s)));
         }
     }
-    let stills = frames
+    Ok(frames
         .iter()
         .map(|f| {
             found
                 .remove(f)
                 .unwrap_or_else(|| Err("past the topic's last message".into()))
         })
-        .collect();
-    Ok(encode_stills(opts, stills))
+        .collect())
+}
+
+/// The stills of frames `frames` (any order, repeats allowed) of a stored
+/// image stream `<file>#<dataset or topic>` under `root`: HDF5 image rows
+/// or a recording's image messages (RLDS record images are not read here).
+pub(crate) fn read_stills(
+    root: &Path,
+    reference: &str,
+    frames: &[i64],
+) -> Result<Vec<Still>, String> {
+    let (file, inner) = reference
+        .split_once('#')
+        .ok_or_else(|| format!("{reference}: not a stored image stream"))?;
+    let path = root.join(file);
+    let mut wanted: Vec<i64> = frames.to_vec();
+    wanted.sort_unstable();
+    wanted.dedup();
+    let got = if is_hdf5(file) {
+        read_rows(&path, inner, &wanted)?
+    } else if inner.starts_with('/') && record_feature(inner).is_none() {
+        read_messages(&path, inner, &wanted)?
+    } else {
+        return Err(format!(
+            "{reference}: images inside TFRecord records are not encoded to video"
+        ));
+    };
+    let by_frame: BTreeMap<i64, Result<(f64, Still), String>> =
+        wanted.into_iter().zip(got).collect();
+    frames
+        .iter()
+        .map(|f| match &by_frame[f] {
+            Ok((_, still)) => Ok(still.clone()),
+            Err(e) => Err(format!("{reference}: frame {f}: {e}")),
+        })
+        .collect()
+}
+
+/// Encodes `stills` (one kind; raw frames of one size) as an H.264 mp4 at
+/// `fps` into `out`, every frame scaled to `size` (even width and height,
+/// as yuv420p needs; one size for every episode of a camera): LeRobot's
+/// video settings (yuv420p, a keyframe every 2 frames, so any frame
+/// decodes fast), one encoder thread and bit-exact flags, so the bytes
+/// depend on the ffmpeg build only.
+pub(crate) fn encode_video(
+    ffmpeg: &Path,
+    stills: &[Still],
+    fps: f64,
+    size: (u32, u32),
+    out: &Path,
+) -> Result<(), String> {
+    use std::io::Write;
+    let first = stills.first().ok_or("no frames to encode")?;
+    if let Some(k) = stills
+        .iter()
+        .position(|s| s.input_args() != first.input_args())
+    {
+        return Err(format!(
+            "frame {k} is stored differently from frame 0 (kind or size): cannot be one video"
+        ));
+    }
+    let scale = format!("scale={}:{}:flags=bicubic", size.0, size.1);
+    let mut cmd = Command::new(ffmpeg);
+    cmd.args(["-hide_banner", "-nostdin", "-nostats", "-v", "error", "-y"])
+        .args(["-framerate", &format!("{fps}")])
+        .args(first.input_args())
+        .args(["-i", "-", "-vf", &scale])
+        .args([
+            "-c:v", "libx264", "-pix_fmt", "yuv420p", "-g", "2", "-crf", "23",
+        ])
+        .args([
+            "-threads",
+            "1",
+            "-flags",
+            "+bitexact",
+            "-fflags",
+            "+bitexact",
+        ])
+        .args(["-map_metadata", "-1", "-movflags", "+faststart"])
+        .arg(out)
+        .stdin(Stdio::piped())
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped());
+    let mut child = cmd
+        .spawn()
+        .map_err(|e| format!("running {}: {e}", ffmpeg.display()))?;
+    let mut stdin = child.stdin.take().expect("stdin is piped");
+    let data: Vec<u8> = stills.iter().flat_map(|s| s.bytes().to_vec()).collect();
+    let writer = std::thread::spawn(move || stdin.write_all(&data));
+    let result = child
+        .wait_with_output()
+        .map_err(|e| format!("ffmpeg: {e}"))?;
+    let _ = writer.join();
+    if result.status.success() {
+        Ok(())
+    } else {
+        Err(ffmpeg_failure(&result))
+    }
 }
 
 /// The picture of a decoded image message.

@@ -551,6 +551,10 @@ fn decode_runs(
         .collect())
 }
 
+/// A still read for one frame (its time, NaN where it has none), or why
+/// it could not be.
+type TimedStill = Result<(f64, Still), String>;
+
 /// A still image to re-encode: its bytes and how ffmpeg is to read them.
 #[derive(Debug, Clone, PartialEq)]
 pub(crate) enum Still {
@@ -626,10 +630,7 @@ impl Still {
 
 /// Re-encodes every still, each run of one kind and size through one
 /// ffmpeg process; `time` is kept per still.
-fn encode_stills(
-    opts: &FramesOptions,
-    stills: Vec<Result<(f64, Still), String>>,
-) -> Vec<Result<Decoded, String>> {
+fn encode_stills(opts: &FramesOptions, stills: Vec<TimedStill>) -> Vec<Result<Decoded, String>> {
     let mut out: Vec<Result<Decoded, String>> = stills
         .iter()
         .map(|s| match s {
@@ -676,11 +677,7 @@ fn decode_rows(
 }
 
 /// Rows `frames` of the image dataset `key` of an HDF5 file, as stills.
-fn read_rows(
-    path: &Path,
-    key: &str,
-    frames: &[i64],
-) -> Result<Vec<Result<(f64, Still), String>>, String> {
+fn read_rows(path: &Path, key: &str, frames: &[i64]) -> Result<Vec<TimedStill>, String> {
     let h5 = crate::formats::hdf5::H5::open(path)?;
     let (shape, _) = h5
         .shape(key)?
@@ -832,11 +829,7 @@ fn decode_messages(
 
 /// Messages `frames` (sorted, distinct indices on the topic) of an image
 /// topic, as stills at their log times.
-fn read_messages(
-    path: &Path,
-    topic: &str,
-    frames: &[i64],
-) -> Result<Vec<Result<(f64, Still), String>>, String> {
+fn read_messages(path: &Path, topic: &str, frames: &[i64]) -> Result<Vec<TimedStill>, String> {
     let bag = ros::open_bag(path).map_err(|e| e.to_string())?;
     let conn = bag
         .connections()
@@ -845,7 +838,7 @@ fn read_messages(
         .ok_or_else(|| format!("topic {topic} is not in the recording"))?;
     let decoder = Decoder::new(conn, path, None).map_err(|e| e.to_string())?;
     let last = frames.last().copied().unwrap_or(-1);
-    let mut found: BTreeMap<i64, Result<(f64, Still), String>> = BTreeMap::new();
+    let mut found: BTreeMap<i64, TimedStill> = BTreeMap::new();
     for msg in bag.messages(&[conn.id]).map_err(|e| e.to_string())? {
         let msg = msg.map_err(|e| e.to_string())?;
         let i = msg.index as i64;
@@ -894,8 +887,7 @@ pub(crate) fn read_stills(
             "{reference}: images inside TFRecord records are not encoded to video"
         ));
     };
-    let by_frame: BTreeMap<i64, Result<(f64, Still), String>> =
-        wanted.into_iter().zip(got).collect();
+    let by_frame: BTreeMap<i64, TimedStill> = wanted.into_iter().zip(got).collect();
     frames
         .iter()
         .map(|f| match &by_frame[f] {

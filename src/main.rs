@@ -85,6 +85,9 @@ enum Cmd {
     Mix(mix_cmd::MixArgs),
     /// Print the resume cursor of a stage at a step.
     MixCursor(mix_cmd::CursorArgs),
+    /// Count every mix source's tokens under the config's rule and store
+    /// them beside its shards, for later mixes to read instead of counting.
+    CountTokens(mix_cmd::CountArgs),
     /// Tokenize a stage's samples with the VLM's tokenizer and pack them
     /// into sequences of at most `[pack] max_len` tokens (input_ids,
     /// labels, position_ids, sample boundaries), per rank and step.
@@ -454,6 +457,7 @@ fn main() -> ExitCode {
         Cmd::Report { cmd } => report_cmd::cmd_report(cmd),
         Cmd::Mix(a) => mix_cmd::cmd_mix(a),
         Cmd::MixCursor(a) => mix_cmd::cmd_mix_cursor(a),
+        Cmd::CountTokens(a) => mix_cmd::cmd_count_tokens(a),
         Cmd::Pack(a) => mix_cmd::cmd_pack(a),
         Cmd::VlmTokenizer(a) => mix_cmd::cmd_vlm_tokenizer(a),
         Cmd::MakeEmbodiedVqa(a) => mix_cmd::cmd_make_embodied_vqa(a),

@@ -56,6 +56,13 @@ pub struct PackArgs {
 }
 
 #[derive(Args)]
+pub struct CountArgs {
+    /// The mix config whose sources are counted (every `[[sources]]`).
+    #[arg(long)]
+    config: PathBuf,
+}
+
+#[derive(Args)]
 pub struct CursorArgs {
     #[arg(long)]
     stage: u32,
@@ -175,7 +182,42 @@ pub fn cmd_make_eriq(a: &EriqArgs) -> Result<ExitCode> {
 fn open(config: &std::path::Path, stage: u32) -> Result<(mixer::MixConfig, mixer::Mixer)> {
     let cfg = mixer::MixConfig::load(config)?;
     let m = mixer::Mixer::open(&cfg, stage)?;
+    for s in m.sources().iter().filter(|s| s.counted) {
+        eprintln!(
+            "source {}: no stored token counts under this rule: counted its {} rows (`pipeline count-tokens --config {}` stores them)",
+            s.id,
+            s.len(),
+            config.display()
+        );
+    }
     Ok((cfg, m))
+}
+
+/// `pipeline count-tokens`: every source's token counts under the config's
+/// rule, stored in the source's `_tokens/` for later mixes to read.
+pub fn cmd_count_tokens(a: &CountArgs) -> Result<ExitCode> {
+    let cfg = mixer::MixConfig::load(&a.config)?;
+    let counter = mixer::open_counter(&cfg)?;
+    for def in &cfg.sources {
+        let t0 = std::time::Instant::now();
+        let src = mixer::load_counted(def, &cfg.tokens, counter.as_deref())?;
+        let rule = src.rule.clone().expect("a mix source has a rule");
+        let path = mixer::store_counts(&src, &rule)?;
+        println!(
+            "{}: {} rows, {} tokens ({}, {:.2} s) -> {}",
+            def.id,
+            src.len(),
+            src.token_sum(),
+            if src.counted {
+                "counted"
+            } else {
+                "already stored"
+            },
+            t0.elapsed().as_secs_f64(),
+            path.display()
+        );
+    }
+    Ok(ExitCode::SUCCESS)
 }
 
 pub fn cmd_mix(a: &MixArgs) -> Result<ExitCode> {

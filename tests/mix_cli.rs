@@ -7,6 +7,7 @@ mod common;
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
+use std::process::Command;
 use std::sync::OnceLock;
 
 use arrow_array::{Array, RecordBatch, StringArray, UInt64Array};
@@ -653,4 +654,70 @@ fn a_resume_at_another_world_size_reads_the_uninterrupted_stream() {
     assert!(o.status.success(), "{}", text(&o));
     let s = String::from_utf8_lossy(&o.stdout);
     assert!(s.contains(r#""2->4": 64, "4->2": 64"#), "{s}");
+}
+
+/// `pipeline count-tokens` stores each source's counts beside its shards;
+/// a later mix reads them instead of counting (and writes the same
+/// stream); counts under another rule, or damaged ones, are counted again.
+#[test]
+fn stored_token_counts_are_read_and_checked() {
+    let t = tempfile::tempdir().unwrap();
+    let golden = repo().join("tests/data/golden");
+    for d in ["vqa_v1", "vqa_v1_embodied", "action_codes_v1"] {
+        copy_tree(&golden.join(d), &t.path().join(d));
+    }
+    let cfg = t.path().join("mix.toml");
+    std::fs::copy(golden.join("golden-mix.toml"), &cfg).unwrap();
+    let mix = |out: &str, cfg: &Path| {
+        let out = t.path().join(out);
+        let o = run(&[
+            "mix",
+            "--stage",
+            "2",
+            "--config",
+            cfg.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+        ]);
+        assert!(o.status.success(), "{}", text(&o));
+        (out, String::from_utf8_lossy(&o.stderr).to_string())
+    };
+    let (counted, log) = mix("counted", &cfg);
+    assert_eq!(log.matches("no stored token counts").count(), 3, "{log}");
+    let o = run(&["count-tokens", "--config", cfg.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", text(&o));
+    for d in ["vqa_v1", "vqa_v1_embodied", "action_codes_v1"] {
+        let c = Command::new(python())
+            .arg(repo().join("tests/python/check_stored_counts.py"))
+            .arg(t.path().join(d))
+            .args(["4", "256"])
+            .output()
+            .unwrap();
+        assert!(c.status.success(), "{d}: {}", text(&c));
+    }
+    let (stored, log) = mix("stored", &cfg);
+    assert!(!log.contains("no stored token counts"), "{log}");
+    assert_same_dataset(&counted, &stored);
+    // Another rule: counted again, and a damaged file is not trusted.
+    let other = t.path().join("other.toml");
+    let text3 = std::fs::read_to_string(&cfg)
+        .unwrap()
+        .replace("chars_per_token = 4", "chars_per_token = 3");
+    std::fs::write(&other, text3).unwrap();
+    let (_, log) = mix("other", &other);
+    assert_eq!(log.matches("no stored token counts").count(), 3, "{log}");
+    let dir = t.path().join("action_codes_v1/_tokens");
+    let u32s: Vec<_> = std::fs::read_dir(&dir)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.extension().is_some_and(|x| x == "u32"))
+        .collect();
+    assert_eq!(u32s.len(), 1, "{u32s:?}");
+    let mut b = std::fs::read(&u32s[0]).unwrap();
+    b[0] ^= 1;
+    std::fs::write(&u32s[0], b).unwrap();
+    let (again, log) = mix("again", &cfg);
+    assert_eq!(log.matches("no stored token counts").count(), 1, "{log}");
+    assert!(log.contains("source action:"), "{log}");
+    assert_same_dataset(&counted, &again);
 }

@@ -206,6 +206,18 @@ impl VisionRule {
     }
 }
 
+/// Token and pad counts of texts already tokenized (by a 64-bit hash of the text),
+/// at most [`TextMemo::MAX`] of them: identical texts (templated
+/// questions, repeated instructions) are tokenized once per source.
+#[derive(Debug, Default)]
+pub struct TextMemo {
+    seen: std::collections::HashMap<u64, (u64, u64)>,
+}
+
+impl TextMemo {
+    pub const MAX: usize = 1 << 20;
+}
+
 /// One sample, rendered: the text with one `<|image_pad|>` per image, the
 /// extra pads each image adds, and the byte spans that carry loss.
 #[derive(Debug, Clone, PartialEq)]
@@ -315,16 +327,37 @@ impl ChatEncoder {
     /// Exact token count: the rendered text's tokens plus each image's
     /// pads beyond the one in the text.
     pub fn count(&self, r: &Rendered) -> Result<u64, String> {
-        let e = self.encode_text(&r.text, false)?;
-        let pads = e.get_ids().iter().filter(|&&i| i == self.image_pad).count();
-        if pads != r.image_tokens.len() {
+        self.count_memo(r, &mut TextMemo::default())
+    }
+
+    /// [`ChatEncoder::count`], a text already tokenized in `memo` not
+    /// tokenized again (its token and pad counts are the same).
+    pub fn count_memo(&self, r: &Rendered, memo: &mut TextMemo) -> Result<u64, String> {
+        let key = {
+            use std::hash::{Hash, Hasher};
+            let mut h = std::collections::hash_map::DefaultHasher::new();
+            r.text.hash(&mut h);
+            h.finish()
+        };
+        let (len, pads) = match memo.seen.get(&key) {
+            Some(&hit) => hit,
+            None => {
+                let e = self.encode_text(&r.text, false)?;
+                let pads = e.get_ids().iter().filter(|&&i| i == self.image_pad).count() as u64;
+                if memo.seen.len() < TextMemo::MAX {
+                    memo.seen.insert(key, (e.len() as u64, pads));
+                }
+                (e.len() as u64, pads)
+            }
+        };
+        if pads != r.image_tokens.len() as u64 {
             return Err(format!(
                 "{pads} {IMAGE_PAD} tokens for {} images",
                 r.image_tokens.len()
             ));
         }
         let images: u64 = r.image_tokens.iter().sum();
-        Ok(e.len() as u64 - pads as u64 + images)
+        Ok(len - pads + images)
     }
 
     /// Ids with every pad run expanded, and the loss mask (a token trains

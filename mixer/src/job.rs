@@ -38,7 +38,7 @@ pub fn samples_batch(samples: &[Sample], plan_only: bool) -> RecordBatch {
             source: s.source_id,
             source_row: s.at.row,
             epoch: s.at.epoch,
-            body: s.body,
+            body: &s.body,
         })
         .collect();
     mixed_batch(&rows, plan_only)
@@ -145,9 +145,12 @@ impl<'a> MixJob<'a> {
                     self.mixer
                         .step_slots(st)
                         .into_iter()
-                        .map(|at| self.mixer.sample(at))
+                        .map(|at| match self.opts.plan_only {
+                            true => Ok(self.mixer.position(at)),
+                            false => self.mixer.sample(at),
+                        })
                 })
-                .collect();
+                .collect::<Result<_, _>>()?;
             rows += samples.len() as u64;
             w.write(&samples_batch(&samples, self.opts.plan_only))?;
             s = e;
@@ -157,28 +160,7 @@ impl<'a> MixJob<'a> {
 
     /// How `tokens` was counted (FORMAT.md, `mixed_samples`).
     fn token_rule(&self, t: &TokenConfig) -> Value {
-        match (&t.vlm, self.mixer.vlm()) {
-            (Some(v), Some(c)) => {
-                let mut rule = json!({
-                    "rule": "exact",
-                    "tokenizer_xxh3": c.tokenizer_xxh3,
-                    "template": v.template,
-                    "system": v.system,
-                    "vision": v.vision.rule(),
-                    "action": if t.render_text { "<act_N> tokens in the assistant turn" } else { "code_len ids after the rendered text" },
-                    "vocab_size": c.vocab_size,
-                });
-                if let Some(p) = v.vision.preset() {
-                    rule["vision_preset"] = json!(p.name());
-                }
-                rule
-            }
-            _ => json!({
-                "text": format!("ceil(chars / {})", t.chars_per_token),
-                "image_tokens": t.image_tokens,
-                "action": "code_len per action sample",
-            }),
-        }
+        crate::source::token_rule(t, self.mixer.vlm())
     }
 
     fn token_mapping(&self) -> Value {

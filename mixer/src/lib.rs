@@ -33,7 +33,10 @@ pub use job::{samples_batch, write_stream, MixJob, WriteOptions, MIX_JOB_DIR};
 pub use pack::{write_packed, PackJob, IGNORE_INDEX, PACK_JOB_DIR};
 pub use records::perm;
 pub use source::{
-    load_counted, load_source, render_actions, ActionInfo, ImageTokens, LoadedSource, VlmCounter,
+    load_counted, load_source, render_actions, source_rule, store_counts, token_rule, ActionInfo,
+    ImageTokens, LoadedSource, StoredCounts, VlmCounter, COUNTS_DIR, ROW_CACHE_BYTES,
 };
-pub use stream::{Cursor, Mixer, Sample, Slot, SourcePlan, CURSOR_FORMAT, CURSOR_VERSION};
+pub use stream::{
+    open_counter, Cursor, Mixer, Sample, Slot, SourcePlan, CURSOR_FORMAT, CURSOR_VERSION,
+};
 pub use vocab::{action_token, export_action_vocab, with_action_tokens, ActionVocab};

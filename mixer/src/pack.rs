@@ -139,7 +139,7 @@ impl<'a> PackJob<'a> {
 
     /// Ids and labels of one sample, checked against the stream's count.
     fn encode(&self, s: &Sample, images: &mut ImageTokens) -> Result<(Vec<u32>, Vec<i32>), String> {
-        let r = self.counter.render(s.body, images)?;
+        let r = self.counter.render(&s.body, images)?;
         let e = self.counter.encoder().encode(&r, self.pack.label_newline)?;
         if e.ids.len() as u64 != s.body.tokens {
             return Err(format!(
@@ -182,7 +182,7 @@ impl<'a> PackJob<'a> {
         let max = self.pack.max_len as usize;
         let mut packs: Vec<PackedRow> = Vec::new();
         for &at in slots {
-            let s = self.mixer.sample(at);
+            let s = self.mixer.sample(at)?;
             let record = |reason: String| MixError::Record {
                 source_id: s.source_id.to_string(),
                 path: self.mixer.sources()[at.source].path.clone(),
@@ -240,7 +240,7 @@ impl<'a> PackJob<'a> {
                 None => (p % b) as usize / (b as usize / w),
                 Some(_) => (0..w).min_by_key(|&r| (load[r], r)).expect("w >= 1"),
             };
-            load[r] += self.mixer.sample(at).body.tokens;
+            load[r] += self.mixer.tokens_of(at);
             ranks[r].push(at);
         }
         ranks
@@ -330,9 +330,9 @@ fn best_fit_steps(mixer: &Mixer, pack: &PackConfig) -> Result<Vec<Vec<Vec<u64>>>
         let Some(at) = stream.next() else {
             return Ok(None);
         };
-        let s = mixer.sample(at);
-        let t = s.body.tokens;
+        let t = mixer.tokens_of(at);
         if t > max {
+            let s = mixer.sample(at)?;
             return Err(MixError::config(
                 "pack.max_len",
                 format!(
@@ -387,9 +387,9 @@ fn budget_steps(mixer: &Mixer, budget: u64) -> Result<Vec<u64>, MixError> {
     let mut used = 0u64;
     for step in 0..mixer.steps() {
         for at in mixer.step_slots(step) {
-            let s = mixer.sample(at);
-            let t = s.body.tokens;
+            let t = mixer.tokens_of(at);
             if t > budget {
+                let s = mixer.sample(at)?;
                 return Err(MixError::config(
                     "pack.tokens_per_step",
                     format!(
@@ -549,9 +549,7 @@ mod tests {
     #[test]
     fn best_fit_plans_are_the_hand_computed_ones() {
         let m = mixer();
-        let tokens: Vec<u64> = (0..8)
-            .map(|p| m.sample(m.slot(p).unwrap()).body.tokens)
-            .collect();
+        let tokens: Vec<u64> = (0..8).map(|p| m.tokens_of(m.slot(p).unwrap())).collect();
         assert_eq!(tokens, [4, 1, 4, 1, 4, 1, 4, 1]);
         // One rank of 6, window 3. Step 0: 0 (room 2), 1 (room 1), 2 waits,
         // 3 (room 0) joins and fits, 4 and 5 wait. Step 1 starts with the

@@ -76,11 +76,11 @@ pub struct Slot {
 }
 
 /// A stream sample: its position and the materialized source row.
-#[derive(Debug, Clone, Copy)]
+#[derive(Debug, Clone)]
 pub struct Sample<'a> {
     pub at: Slot,
     pub source_id: &'a str,
-    pub body: &'a SampleBody,
+    pub body: SampleBody,
 }
 
 /// The deterministic stream of one stage.
@@ -416,13 +416,38 @@ impl Mixer {
         Ok(self.step_slots(step)[(p % self.batch) as usize])
     }
 
-    pub fn sample(&self, at: Slot) -> Sample<'_> {
+    /// The sample at `at`, its row read from its source.
+    pub fn sample(&self, at: Slot) -> Result<Sample<'_>, MixError> {
+        let src = &self.sources[at.source];
+        Ok(Sample {
+            at,
+            source_id: &src.id,
+            body: src.body(at.row)?,
+        })
+    }
+
+    /// The sample at `at` without its row (`--plan-only` writes positions
+    /// only): an empty body with the index's token count.
+    pub fn position(&self, at: Slot) -> Sample<'_> {
         let src = &self.sources[at.source];
         Sample {
             at,
             source_id: &src.id,
-            body: &src.samples[at.row as usize],
+            body: SampleBody {
+                category: String::new(),
+                id: String::new(),
+                conversation: Vec::new(),
+                observations: Vec::new(),
+                action_ids: Vec::new(),
+                tokens: src.tokens_of(at.row),
+            },
         }
+    }
+
+    /// The tokens of the sample at `at`, from its source's index (no row
+    /// is read).
+    pub fn tokens_of(&self, at: Slot) -> u64 {
+        self.sources[at.source].tokens_of(at.row)
     }
 
     /// Checks that `world_size` splits the global batch evenly.
@@ -448,7 +473,7 @@ impl Mixer {
         rank: u64,
         world_size: u64,
         start_step: u64,
-    ) -> Result<impl Iterator<Item = Sample<'_>> + '_, MixError> {
+    ) -> Result<impl Iterator<Item = Result<Sample<'_>, MixError>> + '_, MixError> {
         self.check_world(rank, world_size)?;
         if start_step > self.steps {
             return Err(MixError::Invalid(format!(
@@ -469,7 +494,10 @@ impl Mixer {
     }
 
     /// The whole global stream from `start_step`.
-    pub fn stream(&self, start_step: u64) -> impl Iterator<Item = Sample<'_>> + '_ {
+    pub fn stream(
+        &self,
+        start_step: u64,
+    ) -> impl Iterator<Item = Result<Sample<'_>, MixError>> + '_ {
         (start_step.min(self.steps)..self.steps)
             .flat_map(move |s| self.step_slots(s).into_iter().map(|at| self.sample(at)))
     }
@@ -587,14 +615,15 @@ fn stream_description(
     if let Some(v) = vlm {
         d["vlm"] = json!({
             "tokenizer_xxh3": v.tokenizer_xxh3,
-            "source_tokens": sources.iter().map(|s| s.samples.iter().map(|x| x.tokens).sum::<u64>()).collect::<Vec<_>>(),
+            "source_tokens": sources.iter().map(|s| s.token_sum()).collect::<Vec<_>>(),
         });
     }
     d
 }
 
 /// The exact counter of `[tokens.vlm]` (the tokenizer loaded once per mix).
-fn open_counter(cfg: &MixConfig) -> Result<Option<Arc<VlmCounter>>, MixError> {
+/// The exact counter of a config's `[tokens.vlm]`, if it has one.
+pub fn open_counter(cfg: &MixConfig) -> Result<Option<Arc<VlmCounter>>, MixError> {
     cfg.tokens
         .vlm
         .as_ref()
@@ -610,24 +639,19 @@ pub(crate) mod tests {
 
     /// A loaded source of `n` samples of `tokens` tokens each.
     pub(crate) fn fake(id: &str, n: usize, tokens: u64) -> Arc<LoadedSource> {
-        Arc::new(LoadedSource {
-            id: id.into(),
-            path: std::path::PathBuf::from(id),
-            kind: RecordKind::Vqa,
-            manifest_xxh3: "0123456789abcdef".into(),
-            samples: (0..n)
-                .map(|i| SampleBody {
-                    category: "general".into(),
-                    id: format!("{id}:{i}"),
-                    conversation: vec![],
-                    observations: vec![],
-                    action_ids: vec![],
-                    tokens,
-                })
-                .collect(),
-            action: None,
-            frames: None,
-        })
+        let samples = (0..n)
+            .map(|i| SampleBody {
+                category: "general".into(),
+                id: format!("{id}:{i}"),
+                conversation: vec![],
+                observations: vec![],
+                action_ids: vec![],
+                tokens,
+            })
+            .collect();
+        let mut s = LoadedSource::in_memory(id, RecordKind::Vqa, samples);
+        s.manifest_xxh3 = "0123456789abcdef".into();
+        Arc::new(s)
     }
 
     fn cfg(stage: &str) -> MixConfig {
@@ -651,19 +675,19 @@ pub(crate) mod tests {
     #[test]
     fn positions_are_pure_and_ranks_partition_each_batch() {
         let m = mixer(W, 7, 100, 1, 1);
-        let all: Vec<Slot> = m.stream(0).map(|s| s.at).collect();
+        let all: Vec<Slot> = m.stream(0).map(|s| s.unwrap().at).collect();
         assert_eq!(all.len(), 600);
         for (p, s) in all.iter().enumerate() {
             assert_eq!(m.slot(p as u64).unwrap(), *s);
         }
         let mut union: Vec<u64> = Vec::new();
         for r in 0..4 {
-            union.extend(m.rank_stream(r, 4, 0).unwrap().map(|s| s.at.index));
+            union.extend(m.rank_stream(r, 4, 0).unwrap().map(|s| s.unwrap().at.index));
         }
         union.sort();
         assert_eq!(union, (0..600).collect::<Vec<_>>());
         assert!(m.check_world(0, 5).is_err());
-        let tail: Vec<Slot> = m.stream(20).map(|s| s.at).collect();
+        let tail: Vec<Slot> = m.stream(20).map(|s| s.unwrap().at).collect();
         assert_eq!(tail, all[240..]);
         // source a (7 rows) is exhausted every epoch: each row once per epoch
         let mut per_epoch: BTreeMap<u64, Vec<u64>> = BTreeMap::new();

@@ -4,9 +4,15 @@
 //! group, so reading one sample touches one row group of one file, which is
 //! what a shuffling trainer or a mixer needs on datasets far larger than
 //! memory. Range iteration streams row groups in order for sequential passes.
+//! Each shard's Parquet footer is read once at open (schema, rows, row
+//! groups); the decoded footers kept afterwards are bounded
+//! ([`FOOTERS_KEPT`], least recently used out first), so a dataset of many
+//! thousand shards costs its row-group offsets, not its footers.
 
+use std::collections::HashMap;
 use std::fs::File;
 use std::path::{Path, PathBuf};
+use std::sync::Mutex;
 
 use arrow_array::RecordBatch;
 use arrow_schema::SchemaRef;
@@ -40,11 +46,20 @@ impl VerifyReport {
     }
 }
 
+/// Decoded Parquet footers a dataset keeps after opening, at most.
+pub const FOOTERS_KEPT: usize = 256;
+
 struct ShardMeta {
     path: PathBuf,
-    meta: ArrowReaderMetadata,
     /// Global row offset of each row group within the shard, plus the end.
     rg_offsets: Vec<u64>,
+}
+
+/// The footers kept, by shard, with when each was last used.
+#[derive(Default)]
+struct Footers {
+    tick: u64,
+    kept: HashMap<usize, (ArrowReaderMetadata, u64)>,
 }
 
 pub struct ShardDataset {
@@ -52,6 +67,7 @@ pub struct ShardDataset {
     manifest: Manifest,
     schema: SchemaRef,
     shards: Vec<ShardMeta>,
+    footers: Mutex<Footers>,
 }
 
 impl ShardDataset {
@@ -77,6 +93,7 @@ impl ShardDataset {
             }
         }
         let mut shards = Vec::with_capacity(manifest.shards.len());
+        let mut footers = Footers::default();
         let mut schema: Option<SchemaRef> = None;
         for entry in &manifest.shards {
             let path = dir.join(&entry.file);
@@ -109,11 +126,10 @@ impl ShardDataset {
                 rg_offsets.push(last + rg.num_rows() as u64);
             }
             schema.get_or_insert_with(|| meta.schema().clone());
-            shards.push(ShardMeta {
-                path,
-                meta,
-                rg_offsets,
-            });
+            if footers.kept.len() < FOOTERS_KEPT {
+                footers.kept.insert(shards.len(), (meta, 0));
+            }
+            shards.push(ShardMeta { path, rg_offsets });
         }
         let schema = schema.unwrap_or_else(|| SchemaRef::new(arrow_schema::Schema::empty()));
         Ok(ShardDataset {
@@ -121,7 +137,38 @@ impl ShardDataset {
             manifest,
             schema,
             shards,
+            footers: Mutex::new(footers),
         })
+    }
+
+    /// Shard `shard`'s footer: kept, or read again (and kept, the least
+    /// recently used one out when [`FOOTERS_KEPT`] are).
+    fn footer(&self, shard: usize) -> Result<ArrowReaderMetadata, ShardError> {
+        let mut f = self.footers.lock().unwrap_or_else(|p| p.into_inner());
+        f.tick += 1;
+        let tick = f.tick;
+        if let Some((meta, used)) = f.kept.get_mut(&shard) {
+            *used = tick;
+            return Ok(meta.clone());
+        }
+        drop(f);
+        let path = &self.shards[shard].path;
+        let file = File::open(path).map_err(|e| ShardError::io(path, e))?;
+        let meta = ArrowReaderMetadata::load(&file, ArrowReaderOptions::new())
+            .map_err(|e| ShardError::parquet(path, e))?;
+        let mut f = self.footers.lock().unwrap_or_else(|p| p.into_inner());
+        if f.kept.len() >= FOOTERS_KEPT {
+            let oldest = f
+                .kept
+                .iter()
+                .min_by_key(|(k, (_, t))| (*t, **k))
+                .map(|(k, _)| *k);
+            if let Some(k) = oldest {
+                f.kept.remove(&k);
+            }
+        }
+        f.kept.insert(shard, (meta.clone(), tick));
+        Ok(meta)
     }
 
     pub fn dir(&self) -> &Path {
@@ -165,7 +212,7 @@ impl ShardDataset {
         let sm = &self.shards[shard];
         let file = File::open(&sm.path).map_err(|e| ShardError::io(&sm.path, e))?;
         let rows = (sm.rg_offsets[rg + 1] - sm.rg_offsets[rg]) as usize;
-        let reader = ParquetRecordBatchReaderBuilder::new_with_metadata(file, sm.meta.clone())
+        let reader = ParquetRecordBatchReaderBuilder::new_with_metadata(file, self.footer(shard)?)
             .with_row_groups(vec![rg])
             .with_batch_size(rows.max(1))
             .build()
@@ -178,6 +225,19 @@ impl ShardDataset {
             })?);
         }
         arrow_select_concat(&self.schema, &batches, &sm.path)
+    }
+
+    /// The row group holding global row `row`: `(shard, row group)` and
+    /// the global index of its first row, for readers that cache groups.
+    pub fn group_of(&self, row: u64) -> Result<((usize, usize), u64), ShardError> {
+        let (s, rg) = self.locate(row)?;
+        Ok(((s, rg), self.shards[s].rg_offsets[rg]))
+    }
+
+    /// Row group `rg` of shard `shard` (as [`ShardDataset::group_of`]
+    /// names it), decoded whole.
+    pub fn group(&self, (shard, rg): (usize, usize)) -> Result<RecordBatch, ShardError> {
+        self.read_row_group(shard, rg)
     }
 
     /// One row by global index, as a one-row batch.

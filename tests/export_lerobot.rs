@@ -237,22 +237,29 @@ fn g1_camera_missing_for_some_episodes_is_left_out_with_a_warning() {
     check_export(&out, &chunks, "g1", &format!("lerobot:{}", g1().display()));
 }
 
-/// ALOHA and ARX X7s HDF5 files written by h5py
-/// (tests/fixtures/make_hdf5_fixtures.py), ingested with
-/// configs/aloha-fixture.toml: two sources, so two LeRobot datasets.
-#[test]
-fn aloha_and_arx_hdf5_export_one_dataset_per_source() {
-    let t = tempfile::tempdir().unwrap();
-    let fx = t.path().join("fixtures");
+/// The h5py-written HDF5 fixtures (tests/fixtures/make_hdf5_fixtures.py)
+/// under `dir/fixtures`, and the text of `configs/<config>` pointing at them.
+fn fixture_config(dir: &Path, config: &str) -> (PathBuf, String) {
+    let fx = dir.join("fixtures");
     let o = Command::new(python())
         .arg(repo().join("tests/fixtures/make_hdf5_fixtures.py"))
         .arg(&fx)
         .output()
         .unwrap();
     assert!(o.status.success(), "{}", text(&o));
-    let cfg = std::fs::read_to_string(repo().join("configs/aloha-fixture.toml"))
+    let cfg = std::fs::read_to_string(repo().join("configs").join(config))
         .unwrap()
         .replace("\"../out/fixtures/hdf5/", &format!("\"{}/", fx.display()));
+    (fx, cfg)
+}
+
+/// ALOHA and ARX X7s HDF5 files written by h5py
+/// (tests/fixtures/make_hdf5_fixtures.py), ingested with
+/// configs/aloha-fixture.toml: two sources, so two LeRobot datasets.
+#[test]
+fn aloha_and_arx_hdf5_export_one_dataset_per_source() {
+    let t = tempfile::tempdir().unwrap();
+    let (fx, cfg) = fixture_config(t.path(), "aloha-fixture.toml");
     let chunks = ingest_to(t.path(), &write(t.path(), "aloha.toml", &cfg));
     let out = t.path().join("hdf5-lerobot");
     export_ok(&chunks, &out);
@@ -324,16 +331,7 @@ fn a_ros_bag_and_agibot_world_export_pass_doctor() {
 
     // AgiBot World: its fixture videos are stand-in files ffmpeg cannot
     // read, so the cameras are left out with a warning.
-    let fx = t.path().join("fixtures");
-    let o = Command::new(python())
-        .arg(repo().join("tests/fixtures/make_hdf5_fixtures.py"))
-        .arg(&fx)
-        .output()
-        .unwrap();
-    assert!(o.status.success(), "{}", text(&o));
-    let cfg = std::fs::read_to_string(repo().join("configs/agibot-fixture.toml"))
-        .unwrap()
-        .replace("\"../out/fixtures/hdf5/", &format!("\"{}/", fx.display()));
+    let (_, cfg) = fixture_config(t.path(), "agibot-fixture.toml");
     let dir = t.path().join("agibot");
     std::fs::create_dir_all(&dir).unwrap();
     let chunks = ingest_to(&dir, &write(&dir, "agibot.toml", &cfg));

@@ -5,7 +5,7 @@
 # The source: 1,000,000 synthetic text conversations (seeded word salad,
 # 6-30 word questions, 10-60 word answers) in LLaVA JSON, through
 # `pipeline ingest-vqa`; actions: bench/mix_scale_data.py's 1M-row codes.
-#   bench/mix_scale_vqa.sh > results/mix-scale/vqa-1m.txt
+#   bench/mix_scale_vqa.sh > results/mix-scale/vqa-1m.txt   (after bench/mix_scale.sh 1000000)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 source scripts/env.sh
@@ -28,6 +28,7 @@ PY
   "$bin" ingest-vqa --config "$work/vqa-1m.toml" > /dev/null
 fi
 [ -f "$work/codes-1000000/manifest.json" ] || python3 bench/mix_scale_data.py out/codes-demo "$work/codes-1000000" 1000000 > /dev/null
+[ -f "$work/mix-1000000.toml" ] || { echo "run bench/mix_scale.sh 1000000 first (it writes $work/mix-1000000.toml)" >&2; exit 1; }
 cfg="$work/mix-vqa.toml"
 sed -e "s#path = \"$(realpath out/vqa-demo)\"#path = \"$(realpath "$work/vqa-1m")\"#" \
   -e "s#codes-[0-9]*\"#codes-1000000\"#" "$work/mix-1000000.toml" > "$cfg"

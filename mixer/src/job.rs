@@ -140,17 +140,11 @@ impl<'a> MixJob<'a> {
         let mut s = start;
         while s < end {
             let e = (s + block).min(end);
-            let samples: Vec<Sample> = (s..e)
-                .flat_map(|st| {
-                    self.mixer
-                        .step_slots(st)
-                        .into_iter()
-                        .map(|at| match self.opts.plan_only {
-                            true => Ok(self.mixer.position(at)),
-                            false => self.mixer.sample(at),
-                        })
-                })
-                .collect::<Result<_, _>>()?;
+            let slots: Vec<crate::Slot> = (s..e).flat_map(|st| self.mixer.step_slots(st)).collect();
+            let samples: Vec<Sample> = match self.opts.plan_only {
+                true => slots.iter().map(|&at| self.mixer.position(at)).collect(),
+                false => self.mixer.samples(&slots)?,
+            };
             rows += samples.len() as u64;
             w.write(&samples_batch(&samples, self.opts.plan_only))?;
             s = e;

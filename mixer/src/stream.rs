@@ -426,6 +426,28 @@ impl Mixer {
         })
     }
 
+    /// The samples at `slots`, in order, their rows read source by source
+    /// in row order, so each decoded row group serves every slot of the
+    /// call that lies in it.
+    pub fn samples(&self, slots: &[Slot]) -> Result<Vec<Sample<'_>>, MixError> {
+        let mut order: Vec<usize> = (0..slots.len()).collect();
+        order.sort_by_key(|&k| (slots[k].source, slots[k].row));
+        let mut bodies: Vec<Option<SampleBody>> = vec![None; slots.len()];
+        for k in order {
+            let at = slots[k];
+            bodies[k] = Some(self.sources[at.source].body(at.row)?);
+        }
+        Ok(slots
+            .iter()
+            .zip(bodies)
+            .map(|(&at, b)| Sample {
+                at,
+                source_id: &self.sources[at.source].id,
+                body: b.expect("every slot read"),
+            })
+            .collect())
+    }
+
     /// The sample at `at` without its row (`--plan-only` writes positions
     /// only): an empty body with the index's token count.
     pub fn position(&self, at: Slot) -> Sample<'_> {

@@ -10,15 +10,15 @@
 //! bounded in bytes. Memory is then the token column and the cache,
 //! whatever the size of the source's text.
 
-use std::collections::HashMap;
 use std::path::{Path, PathBuf};
-use std::sync::{Arc, Mutex};
+use std::sync::Arc;
 
 use arrow_array::{Array, RecordBatch};
 use records::{CodeAttrs, CodeColumns, KindAttrs, VqaAttrs, VqaColumns};
 pub use records::{Observation, SampleBody};
 use serde::Serialize;
 use serde_json::{json, Value};
+use shards::lru::Lru;
 use shards::{OpenOptions, RecordKind, ShardDataset};
 
 use crate::chat::{self, ChatEncoder, VisionRule};
@@ -124,16 +124,9 @@ impl LoadedSource {
 struct ShardRows {
     ds: ShardDataset,
     tokens: TokenConfig,
-    /// Bytes of decoded groups kept ([`ROW_CACHE_BYTES`]).
-    budget: usize,
-    cache: Mutex<GroupCache>,
-}
-
-#[derive(Default)]
-struct GroupCache {
-    used: usize,
-    tick: u64,
-    groups: HashMap<(usize, usize), (Arc<RecordBatch>, u64)>,
+    /// Decoded row groups by `(shard, row group)`, at most
+    /// [`ROW_CACHE_BYTES`] of Arrow memory.
+    cache: Lru<(usize, usize), Arc<RecordBatch>>,
 }
 
 impl ShardRows {
@@ -151,32 +144,11 @@ impl ShardRows {
     }
 
     fn group(&self, key: (usize, usize)) -> Result<Arc<RecordBatch>, shards::ShardError> {
-        let mut c = self.cache.lock().unwrap_or_else(|p| p.into_inner());
-        c.tick += 1;
-        let tick = c.tick;
-        if let Some((rb, used)) = c.groups.get_mut(&key) {
-            *used = tick;
-            return Ok(rb.clone());
-        }
-        drop(c);
-        let rb = Arc::new(self.ds.group(key)?);
-        let size = rb.get_array_memory_size();
-        let mut c = self.cache.lock().unwrap_or_else(|p| p.into_inner());
-        while c.used + size > self.budget && !c.groups.is_empty() {
-            let oldest = *c
-                .groups
-                .iter()
-                .min_by_key(|(k, (_, t))| (*t, **k))
-                .map(|(k, _)| k)
-                .expect("not empty");
-            if let Some((old, _)) = c.groups.remove(&oldest) {
-                c.used -= old.get_array_memory_size();
-            }
-        }
-        if c.groups.insert(key, (rb.clone(), tick)).is_none() {
-            c.used += size;
-        }
-        Ok(rb)
+        self.cache.get_or_load(
+            key,
+            |rb| rb.get_array_memory_size(),
+            || self.ds.group(key).map(Arc::new),
+        )
     }
 }
 
@@ -645,8 +617,7 @@ fn index(
         rows: Rows::Shards(Box::new(ShardRows {
             ds,
             tokens: tokens.clone(),
-            budget: ROW_CACHE_BYTES,
-            cache: Mutex::new(GroupCache::default()),
+            cache: Lru::new(ROW_CACHE_BYTES),
         })),
     })
 }
@@ -874,7 +845,7 @@ mod tests {
         let Rows::Shards(rows) = &mut src.rows else {
             panic!("shard source")
         };
-        rows.budget = 1;
+        rows.cache = Lru::new(1);
         let ds = ShardDataset::open(&dir).unwrap();
         let n = src.len();
         assert!(n > 20, "{n} rows");
@@ -901,11 +872,10 @@ mod tests {
         let Rows::Shards(rows) = &src.rows else {
             unreachable!()
         };
-        let c = rows.cache.lock().unwrap();
         assert!(
-            c.groups.len() <= 1 && c.tick > n,
+            rows.cache.len() <= 1 && rows.cache.lookups() > n,
             "{} groups kept",
-            c.groups.len()
+            rows.cache.len()
         );
     }
 

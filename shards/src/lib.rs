@@ -13,6 +13,7 @@
 pub mod crash;
 mod error;
 pub mod fsio;
+pub mod lru;
 mod manifest;
 mod reader;
 mod schema;

@@ -9,10 +9,8 @@
 //! ([`FOOTERS_KEPT`], least recently used out first), so a dataset of many
 //! thousand shards costs its row-group offsets, not its footers.
 
-use std::collections::HashMap;
 use std::fs::File;
 use std::path::{Path, PathBuf};
-use std::sync::Mutex;
 
 use arrow_array::RecordBatch;
 use arrow_schema::SchemaRef;
@@ -20,6 +18,7 @@ use parquet::arrow::arrow_reader::{
     ArrowReaderMetadata, ArrowReaderOptions, ParquetRecordBatchReaderBuilder,
 };
 
+use crate::lru::Lru;
 use crate::manifest::{Manifest, RecordKind};
 use crate::{fsio, schema_fingerprint, ShardError};
 
@@ -55,19 +54,13 @@ struct ShardMeta {
     rg_offsets: Vec<u64>,
 }
 
-/// The footers kept, by shard, with when each was last used.
-#[derive(Default)]
-struct Footers {
-    tick: u64,
-    kept: HashMap<usize, (ArrowReaderMetadata, u64)>,
-}
-
 pub struct ShardDataset {
     dir: PathBuf,
     manifest: Manifest,
     schema: SchemaRef,
     shards: Vec<ShardMeta>,
-    footers: Mutex<Footers>,
+    /// Decoded footers by shard, at most [`FOOTERS_KEPT`].
+    footers: Lru<usize, ArrowReaderMetadata>,
 }
 
 impl ShardDataset {
@@ -93,7 +86,7 @@ impl ShardDataset {
             }
         }
         let mut shards = Vec::with_capacity(manifest.shards.len());
-        let mut footers = Footers::default();
+        let footers = Lru::new(FOOTERS_KEPT);
         let mut schema: Option<SchemaRef> = None;
         for entry in &manifest.shards {
             let path = dir.join(&entry.file);
@@ -126,8 +119,8 @@ impl ShardDataset {
                 rg_offsets.push(last + rg.num_rows() as u64);
             }
             schema.get_or_insert_with(|| meta.schema().clone());
-            if footers.kept.len() < FOOTERS_KEPT {
-                footers.kept.insert(shards.len(), (meta, 0));
+            if footers.len() < FOOTERS_KEPT {
+                footers.insert(shards.len(), meta, 1);
             }
             shards.push(ShardMeta { path, rg_offsets });
         }
@@ -137,38 +130,23 @@ impl ShardDataset {
             manifest,
             schema,
             shards,
-            footers: Mutex::new(footers),
+            footers,
         })
     }
 
     /// Shard `shard`'s footer: kept, or read again (and kept, the least
     /// recently used one out when [`FOOTERS_KEPT`] are).
     fn footer(&self, shard: usize) -> Result<ArrowReaderMetadata, ShardError> {
-        let mut f = self.footers.lock().unwrap_or_else(|p| p.into_inner());
-        f.tick += 1;
-        let tick = f.tick;
-        if let Some((meta, used)) = f.kept.get_mut(&shard) {
-            *used = tick;
-            return Ok(meta.clone());
-        }
-        drop(f);
-        let path = &self.shards[shard].path;
-        let file = File::open(path).map_err(|e| ShardError::io(path, e))?;
-        let meta = ArrowReaderMetadata::load(&file, ArrowReaderOptions::new())
-            .map_err(|e| ShardError::parquet(path, e))?;
-        let mut f = self.footers.lock().unwrap_or_else(|p| p.into_inner());
-        if f.kept.len() >= FOOTERS_KEPT {
-            let oldest = f
-                .kept
-                .iter()
-                .min_by_key(|(k, (_, t))| (*t, **k))
-                .map(|(k, _)| *k);
-            if let Some(k) = oldest {
-                f.kept.remove(&k);
-            }
-        }
-        f.kept.insert(shard, (meta.clone(), tick));
-        Ok(meta)
+        self.footers.get_or_load(
+            shard,
+            |_| 1,
+            || {
+                let path = &self.shards[shard].path;
+                let file = File::open(path).map_err(|e| ShardError::io(path, e))?;
+                ArrowReaderMetadata::load(&file, ArrowReaderOptions::new())
+                    .map_err(|e| ShardError::parquet(path, e))
+            },
+        )
     }
 
     pub fn dir(&self) -> &Path {
